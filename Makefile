@@ -1,10 +1,10 @@
-# The two commands of the README: `make demo` and `make test`. Both set up .venv on first use.
+# The README's commands: `make demo`, `make e2e` and `make test`. All set up .venv on first use.
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 PYTEST_ARGS ?=
 
-.PHONY: demo test test-main test-vllm setup lint clean
+.PHONY: demo e2e test test-main test-vllm setup lint clean
 
 setup: $(STAMP)
 
@@ -19,15 +19,22 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(PY) jobs/distill.py $(ARGS)
 
+# prepare -> distill -> train -> evaluate on the demo data, each stage as `python jobs/<job>.py` (infra/e2e.py).
+e2e: $(STAMP)
+	$(PY) infra/e2e.py $(ARGS)
+
 test: lint test-main test-vllm
 
+# -rs lists every skip with its reason, --durations=15 the slowest tests (the suite stays under 45 minutes).
+# infra/setup-test-deps.sh: system packages some tests need (chromium for the report tests), only when missing.
 test-main: $(STAMP)
-	$(PY) -m pytest tests -q $(PYTEST_ARGS)
+	bash infra/setup-test-deps.sh
+	$(PY) -m pytest tests -q -rs --durations=15 $(PYTEST_ARGS)
 
 # vLLM needs its own environment (it pins another torch and transformers): see infra/setup-vllm-env.sh.
 test-vllm: $(STAMP)
 	bash infra/setup-vllm-env.sh
-	.venv-vllm/bin/python -m pytest tests/vllm -q -p no:cacheprovider $(PYTEST_ARGS)
+	.venv-vllm/bin/python -m pytest tests/vllm -q -rs --durations=15 -p no:cacheprovider $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check platform pipelines jobs tests infra

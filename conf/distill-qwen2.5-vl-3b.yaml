@@ -22,15 +22,7 @@ models:
       enable_prefix_caching: true
       max_num_seqs: 64
       max_num_batched_tokens: null   # tokens per engine step; null: vLLM's default for the device
-loop:
-  strategy: crv
-  revisions_per_round: 2
-  max_rounds: 5
-  temperature: 0.5
-  top_p: 0.92
-  max_tokens: 500
-  verify:
-    mode: generate
+loop:                # the loop's defaults are the paper's (crv, M=2, R=5, T=0.5, top_p 0.92, 500 tokens)
   max_active: 128
 examples_per_batch: 256
 wandb:

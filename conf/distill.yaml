@@ -10,25 +10,21 @@ models:
     path: tiny:qwen2_5_vl
     engine: transformers
     batch_size: 16     # sequences per engine forward pass
-    replicas: 1        # actors in this model's pool
+    replicas: 1        # actors in this model's pool, or [min, max]: an autoscaling pool
     num_cpus: 1
     num_gpus: 0
-    max_tasks_in_flight: null  # batches queued per replica (null: Ray's 4; 1 balances few large batches)
+    max_tasks_in_flight: null  # batches queued per replica (null: Ray's default, 2x max_concurrent_batches)
+    max_concurrent_batches: 4  # batches one replica works on at once (their examples share loop.max_active)
+# The loop's own defaults apply (selfrevision.distill.config.LoopConfig: strategy crv, M = the
+# strategy's default, R=5, T=0.5, top_p 0.92, ...); only the demo's deliberate deviations are here.
+# The paper's setting: config=conf/paper/distill.yaml.
 loop:
-  strategy: crv
-  revisions_per_round: 2
-  max_rounds: 5
-  temperature: 0.5
-  top_p: 0.92
   max_tokens: 32     # the paper uses 500; a random-weight model rarely stops, so the demo keeps it short
   verify:
-    mode: generate
-    swap: false
     max_tokens: 8
-  max_active: 32
-examples_per_batch: 16
+examples_per_batch: 64 # examples per actor call = per shard (engine fill comes from loop.max_active)
 wandb:
   mode: offline
 ray:
-  address: null      # null: local Ray in-process (or RAY_ADDRESS when run by `ray job submit`)
+  address: null      # null: RAY_ADDRESS (`ray job submit` sets it), else a new local instance; auto: the cluster `ray start` left here; or an address
   num_cpus: null

@@ -3,7 +3,7 @@
 # ratings.csv (+ absolute.* with absolute=true; agreement.* for suite=agreement).
 output_dir: runs
 # run_name: defaults to a UTC timestamp
-suite: judge              # judge | agreement
+suite: judge              # judge | agreement | embodied | traces
 
 # One dataset from the command line: input=<distill run dir | pairs CSV/parquet | demo>; its name in the
 # tables is the input's folder/file name. For several datasets side by side, use `datasets` instead.
@@ -35,10 +35,12 @@ judge:
   name: null              # identity in the cache (default: model)
   base_url: https://api.openai.com/v1
   api_key_env: OPENAI_API_KEY   # the variable's NAME; the key is read from the environment only
-  prompt: judge_pairwise
+  prompt: judge_pairwise  # judge_pairwise@project-v1 | judge_pairwise@authors-v1 (the published judge)
   rubric_prompt: judge_rubric
   orders: both            # both: a win needs both orders to agree | single: one seeded random order
-  temperature: 0.0
+  # image_position: first | last (after the text, as the published judge)
+  # parsing: tolerant | reference (strict JSON, exactly "A"/"B" else a tie, as the published judge)
+  temperature: 0.0        # null: not sent (the API's default, as the published judge)
   max_tokens: 500
   parse_retries: 2
   retry_temperature: 0.7
@@ -73,8 +75,7 @@ embodied:                 # suite=embodied: the block world (full schema and def
     engine: transformers
     num_cpus: 1
   methods: [p0, crv]      # distill loop strategies compared (Table 3 rows)
-  loop:
-    max_tokens: 64
+  loop: {}                # the loop's defaults (500 tokens: an 8-block plan fits); the paper's: conf/paper/blocks.yaml
   executor: block         # block: parse "Move the red block to (.4,.1)"; code: code as policies in the sandbox
   coder: null             # null: the planner writes the code
   trace_paths: false      # also score HAMSTER-style path traces per plan step
@@ -84,6 +85,29 @@ embodied:                 # suite=embodied: the block world (full schema and def
   parallel:
     num_cpus_per_task: 0.5
     cases_per_task: 8
+
+traces:                   # suite=traces: input=<hamster_eval.csv-style CSV> image_root=DIR (selfrevision/evaluate/traces.py)
+  methods: [p0, crv]      # distill strategies run by the planner (the authors' hamster prompts), or names under sources
+  planner:                # who writes the plans (any engine); the paper: google/gemma-3-12b-it and -27b-it
+    name: tiny-qwen2.5-vl
+    path: tiny:qwen2_5_vl
+  # loop: {...}           # the distill loop for every strategy method (prompts default to *@authors-hamster-v1)
+  path_model:             # a HAMSTER server (OpenAI-compatible), or any VLM answering <ans>[(x, y), ...]</ans>
+    name: hamster
+    path: HAMSTER_dev
+    engine: openai
+    openai: {base_url: "http://127.0.0.1:8000"}
+  path_prompt: hamster_path       # HAMSTER's own prompt (hamster_path@hamster-beta-v1)
+  path_max_tokens: 128
+  path_temperature: 0.0
+  path_parse_retries: 0   # re-asks for a reply with no path in it; what still fails is a failed step
+  image_max_side: 1024    # drawn step images
+  rater: null             # a VLM rater of the drawn paths (any engine), e.g. {path: gpt-4o, engine: openai}
+  rater_prompt: trace_rating
+  rater_max_tokens: 16
+  ratings: null           # a filled ratings.csv: recompute trace_table.* from it, calling no model
+  rater_ratings: []       # with ratings: rater_ratings.csv files (or their run folders) for agreement
+  sheet_seed: 0           # plan order on the rating sheet (blinded as Plan 1, Plan 2)
 
 wandb:
   mode: offline

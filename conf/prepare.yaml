@@ -63,7 +63,8 @@ models:
     path: gpt-4o
     engine: openai
     batch_size: 16   # images per actor call (the engine keeps max_concurrency requests in flight)
-    replicas: 1
+    replicas: 1      # or [min, max]: an autoscaling pool
+    max_concurrent_batches: 4  # batches one replica works on at once
     num_cpus: 0.25
     num_gpus: 0
     openai:
@@ -78,5 +79,5 @@ progress: true
 wandb:
   mode: offline
 ray:
-  address: null      # null: local Ray in-process (or RAY_ADDRESS when run by `ray job submit`)
+  address: null      # null: RAY_ADDRESS (`ray job submit` sets it), else a new local instance; auto: the cluster `ray start` left here; or an address
   num_cpus: null

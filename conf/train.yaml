@@ -17,7 +17,7 @@ data:
   strategy: null       # only rows of this distill strategy
   source_model: null   # read <input>/<source_model>/shards instead of the trained model's
   prompt_format: bare_request   # bare_request (published code) | planning_instruction (paper prompt)
-  system_prompt: "You are a helpful assistant."
+  system_prompt: system@qwen-default-v1   # a system@<version> template (system@authors-v1: the published one) or null
   planning_prompt: initial_plan
   wrap_plan_tags: null # null: <plan> tags exactly with planning_instruction
   dev_size: 100        # held-out dev examples (best checkpoint by dev loss)
@@ -55,5 +55,5 @@ checkpoint:
 wandb:
   mode: offline
 ray:
-  address: null        # null: local Ray in-process (or RAY_ADDRESS when run by `ray job submit`)
+  address: null        # null: RAY_ADDRESS (`ray job submit` sets it), else a new local instance; auto: the cluster `ray start` left here; or an address
   num_cpus: null

@@ -13,12 +13,13 @@ import sys
 
 from selfrevision.evaluate.config import EvaluateConfig
 from selfrevision.evaluate.suites import SUITES, run_evaluation
-from selfrevision.runtime import run_job
+from selfrevision.runtime import HELP_WORDS, run_job
 
 
 def main(argv: list[str]) -> int:
-    # A bare suite name is shorthand for suite=<name>.
-    args = [f"suite={a}" if a in SUITES else a for a in argv]
+    # A bare suite name is shorthand for suite=<name> (but `--help judge` asks for the judge section).
+    args = [f"suite={a}" if a in SUITES and (i == 0 or argv[i - 1] not in HELP_WORDS) else a
+            for i, a in enumerate(argv)]
     return run_job("evaluate", EvaluateConfig, run_evaluation, args)
 
 

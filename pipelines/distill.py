@@ -7,10 +7,14 @@ Stages, one concern each:
    id (hash of image content and request) and mark unusable inputs (missing file, empty request)
    with an error reason so they become error rows instead of disappearing.
 3. A ``filter`` per model drops the ids that model has already written (resume).
-4. :class:`DistillWorker` (an actor pool per model, sized by the model's Ray resources): decodes
-   and budgets images, runs the self-distillation loop on a batch of examples as one state
-   machine (all calls of a stage go to the engine together), and writes the batch as one atomic
-   shard under ``<run_dir>/<model>/shards/``. It returns only small summary rows to the driver.
+4. :class:`DistillWorker` (an actor pool per model, sized by the model's Ray resources): an async
+   actor that works on ``max_concurrent_batches`` Ray Data batches at once. It decodes and budgets
+   each batch's images and hands its examples to the replica's one
+   :class:`~selfrevision.distill.ExampleScheduler`, which keeps ``loop.max_active`` examples in
+   flight across all those batches, each moving on as soon as its own replies arrive; so
+   ``max_active``, not ``examples_per_batch``, sets how busy the engine is. When a batch's last
+   example is done, the batch is written as one atomic shard under ``<run_dir>/<model>/shards/``
+   and only small summary rows go back to the driver.
 
 Exactly-once: shard names derive from their ids, so a retried batch replaces its own shard; the
 driver removes any id written twice by different batches when the run ends
@@ -19,17 +23,19 @@ driver removes any id written twice by different batches when the run ends
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
+from collections.abc import Coroutine, Iterable
 from typing import Any
 
 import pandas as pd
 import pyarrow as pa
 
-from pipelines.actor_pool import model_pool
+from pipelines.actor_pool import EngineFactory, model_pool
 from selfrevision.config.schema import ModelConfig
 from selfrevision.data.images import DEFAULT_MAX_DECODE_PIXELS, ImageError, decode_image, read_image_bytes
 from selfrevision.data.pairs import example_id
-from selfrevision.distill import LoopConfig, LoopExample, run_examples
+from selfrevision.distill import ExampleScheduler, LoopConfig, LoopExample, LoopResult
 from selfrevision.io import ShardWriter
 
 # The columns every distill shard has, in order (an explicit schema keeps all-error shards and
@@ -85,7 +91,7 @@ def resolve_examples(batch: pd.DataFrame, max_request_chars: int) -> pd.DataFram
                 if data is None:
                     error = "missing_image: no image_path or image_bytes"
             except ImageError as exc:
-                data, error = None, f"image_{exc.reason}: {exc}"
+                data, error = None, exc.error_reason
         digest = hashlib.blake2b(data, digest_size=16).hexdigest() if data else f"path:{path}"
         if not request:
             error = error or "empty_request"
@@ -100,9 +106,14 @@ def resolve_examples(batch: pd.DataFrame, max_request_chars: int) -> pd.DataFram
 
 
 class DistillWorker:
-    """One replica of a model: holds its engine and turns batches of examples into shards."""
+    """One replica of a model: holds its engine and its scheduler, turns batches into shards.
 
-    def __init__(self, model: dict, loop: dict, shards_dir: str, max_decode_pixels: int = DEFAULT_MAX_DECODE_PIXELS):
+    ``engine_factory`` replaces :func:`~selfrevision.engines.build_engine` (benchmarks run the job
+    with an engine double).
+    """
+
+    def __init__(self, model: dict, loop: dict, shards_dir: str, max_decode_pixels: int = DEFAULT_MAX_DECODE_PIXELS,
+                 engine_factory: EngineFactory | None = None):
         import ray
 
         from selfrevision.engines import build_engine
@@ -111,7 +122,8 @@ class DistillWorker:
         self.loop = LoopConfig.model_validate(loop)
         self.max_decode_pixels = max_decode_pixels
         self.writer = ShardWriter(shards_dir, schema=SHARD_SCHEMA)
-        self.engine = build_engine(self.model)
+        self.engine = (engine_factory or build_engine)(self.model)
+        self.scheduler = ExampleScheduler(self.engine, self.loop)
         self.node_id = ray.get_runtime_context().get_node_id()
 
     def _error_row(self, row: dict, reason: str) -> dict:
@@ -119,9 +131,8 @@ class DistillWorker:
                 "improved": False, "rounds": 0, "n_calls": 0, "prompt_tokens": 0, "completion_tokens": 0,
                 "wall_time_s": 0.0, "engine_time_s": 0.0, "flags": "{}", "trace": "[]", "error": reason}
 
-    def __call__(self, batch: pd.DataFrame) -> pd.DataFrame:
-        rows = batch.to_dict("records")
-        by_id = {row["example_id"]: row for row in rows}
+    def _examples(self, rows: list[dict]) -> tuple[dict[str, dict], list[LoopExample]]:
+        """Error rows for unusable inputs, and the decoded examples to run."""
         out: dict[str, dict] = {}
         examples, queued = [], set()
         for row in rows:
@@ -134,11 +145,18 @@ class DistillWorker:
                 image = decode_image(row["image_bytes"], max_pixels=self.model.local.max_pixels,
                                      max_decode_pixels=self.max_decode_pixels)
             except ImageError as exc:
-                out[row["example_id"]] = self._error_row(row, f"image_{exc.reason}: {exc}")
+                out[row["example_id"]] = self._error_row(row, exc.error_reason)
                 continue
             examples.append(LoopExample(row["example_id"], image, row["request"]))
             queued.add(row["example_id"])
-        for result in run_examples(self.engine, examples, self.loop):
+        return out, examples
+
+    async def __call__(self, batch: pd.DataFrame) -> pd.DataFrame:
+        rows = batch.to_dict("records")
+        by_id = {row["example_id"]: row for row in rows}
+        # Decoding and writing run off the event loop: the other batches' examples keep moving.
+        out, examples = await asyncio.to_thread(self._examples, rows)
+        for result in await _all(self.scheduler.run(example) for example in examples):
             out[result.example_id] = result.to_row()
         records = []
         for ident, record in out.items():
@@ -148,28 +166,41 @@ class DistillWorker:
                 record["image_bytes"] = source["image_bytes"]
             record.update(model=self.model.name, strategy=self.loop.strategy, node_id=self.node_id)
             records.append({field.name: record.get(field.name) for field in SHARD_SCHEMA})
-        self.writer.write(pa.Table.from_pylist(records, schema=SHARD_SCHEMA))
+        await asyncio.to_thread(self.writer.write, pa.Table.from_pylist(records, schema=SHARD_SCHEMA))
         return pd.DataFrame.from_records([{c: r[c] for c in SUMMARY_COLUMNS} for r in records],
                                          columns=SUMMARY_COLUMNS)
 
 
+async def _all(coroutines: Iterable[Coroutine[Any, Any, LoopResult]]) -> list[LoopResult]:
+    """Every coroutine's result; if one raises (a broken engine), the others are cancelled first."""
+    tasks = [asyncio.ensure_future(c) for c in coroutines]
+    try:
+        return await asyncio.gather(*tasks)
+    except BaseException:
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        raise
+
+
 def build_model_branch(examples, model: ModelConfig, loop: LoopConfig, shards_dir: str, done: set[str],
-                       examples_per_batch: int, max_decode_pixels: int, task_num_cpus: float):
+                       examples_per_batch: int, max_decode_pixels: int, task_num_cpus: float,
+                       engine_factory: EngineFactory | None = None):
     """The examples this model still has to do, through its own actor pool."""
     todo = examples.filter(lambda row: row["example_id"] not in done, num_cpus=task_num_cpus) if done else examples
     return todo.map_batches(
         DistillWorker,
         fn_constructor_kwargs={"model": model.model_dump(), "loop": loop.model_dump(), "shards_dir": shards_dir,
-                               "max_decode_pixels": max_decode_pixels},
+                               "max_decode_pixels": max_decode_pixels, "engine_factory": engine_factory},
         batch_size=examples_per_batch,
         batch_format="pandas",
-                **model_pool(model),
+        **model_pool(model),
     )
 
 
 def build_pipeline(pairs, models: list[ModelConfig], loop: LoopConfig, shards_dirs: dict[str, str],
                    done: dict[str, set[str]], examples_per_batch: int, max_request_chars: int,
-                   task_num_cpus: float, max_decode_pixels: int):
+                   task_num_cpus: float, max_decode_pixels: int, engine_factory: EngineFactory | None = None):
     """One dataset whose execution runs every model's actor pool in parallel."""
     # One block per actor call: an actor pool takes whole blocks, so an input read as a few large
     # blocks (a CSV, small parquet files that Ray Data reads together) would keep one replica busy
@@ -179,7 +210,7 @@ def build_pipeline(pairs, models: list[ModelConfig], loop: LoopConfig, shards_di
                                  ).repartition(target_num_rows_per_block=examples_per_batch)
     branches = [
         build_model_branch(examples, m, loop, shards_dirs[m.name], done[m.name], examples_per_batch,
-                           max_decode_pixels, task_num_cpus)
+                           max_decode_pixels, task_num_cpus, engine_factory)
         for m in models
     ]
     return branches[0].union(*branches[1:]) if len(branches) > 1 else branches[0]

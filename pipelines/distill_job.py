@@ -12,8 +12,8 @@ from collections import Counter
 from typing import Any
 
 from pydantic import Field
-from tqdm import tqdm
 
+from pipelines.actor_pool import EngineFactory
 from pipelines.distill import SHARD_SCHEMA, build_pipeline
 from selfrevision.config.schema import JobConfig
 from selfrevision.data.images import DEFAULT_MAX_DECODE_PIXELS
@@ -27,6 +27,7 @@ from selfrevision.io import (
     scan_done_ids,
     write_json_atomic,
 )
+from selfrevision.progress import Progress
 from selfrevision.runtime import RunContext, init_ray
 from selfrevision.tracking import Tracker
 
@@ -35,11 +36,13 @@ class DistillConfig(JobConfig):
     """``conf/distill.yaml``: the shared job contract plus the loop and the pipeline's knobs."""
 
     loop: LoopConfig = Field(default_factory=LoopConfig)
-    # Examples handed to one actor call: the loop runs them as one state machine and writes them
-    # as one shard, so this sets both the engine's batch fill and the shard size.
-    examples_per_batch: int = Field(16, ge=1)
+    # Examples handed to one actor call and written as one shard when its last example is done: the
+    # shard size (a resume reads one id column per shard). How busy the engine is comes from
+    # loop.max_active, fed by models.N.max_concurrent_batches such batches at once.
+    examples_per_batch: int = Field(64, ge=1)
     max_request_chars: int = Field(2000, ge=1)
     max_decode_pixels: int = Field(DEFAULT_MAX_DECODE_PIXELS, ge=1)
+    # Seconds between progress lines in the log (done/total, examples/s, ETA, errors) and W&B points.
     log_every_s: float = Field(10.0, gt=0)
     samples_to_log: int = Field(16, ge=0)
 
@@ -90,7 +93,8 @@ def log_samples(tracker: Tracker, shards_dir: str, n: int) -> None:
     tracker.log_table("samples", ["image", "request", "p0", "final_plan", "improved", "calls", "error"], rows)
 
 
-def run_distill(cfg: DistillConfig, ctx: RunContext) -> dict[str, Any]:
+def run_distill(cfg: DistillConfig, ctx: RunContext, engine_factory: EngineFactory | None = None) -> dict[str, Any]:
+    """The job; ``engine_factory`` replaces ``build_engine`` in the actors (benchmarks' engine doubles)."""
     init_ray(cfg)
     pairs = read_pairs(cfg.input, cfg.image_root, cfg.limit, num_cpus=cfg.ray.task_num_cpus)
     n_input = pairs.count()
@@ -99,17 +103,17 @@ def run_distill(cfg: DistillConfig, ctx: RunContext) -> dict[str, Any]:
         remove_temporaries(path)  # a previous run killed mid-write
     done = {name: scan_done_ids(path) for name, path in shards.items()}
     dataset = build_pipeline(pairs, cfg.models, cfg.loop, shards, done, cfg.examples_per_batch,
-                             cfg.max_request_chars, cfg.ray.task_num_cpus, cfg.max_decode_pixels)
+                             cfg.max_request_chars, cfg.ray.task_num_cpus, cfg.max_decode_pixels, engine_factory)
     tracker = Tracker(cfg.wandb, ctx.run_dir, cfg.run_name, cfg.model_dump(mode="json"), job_type="distill")
     todo = sum(max(n_input - len(d), 0) for d in done.values())
     started = last_log = time.time()
     processed: Counter = Counter()
     stats: Counter = Counter()
-    with tqdm(total=todo, desc="distill", unit="ex", disable=None) as bar:
+    with Progress("distill", todo, "ex", cfg.log_every_s) as progress:
         for batch in dataset.iter_batches(batch_size=None, batch_format="pandas"):
-            bar.update(len(batch))
             processed.update(batch["model"].tolist())
             ok = batch[batch["error"].isna()]
+            progress.update(len(batch), errors=len(batch) - len(ok))
             stats.update(done=len(batch), ok=len(ok), improved=int(ok["improved"].sum()),
                          calls=int(ok["n_calls"].sum()), tokens=int(batch["completion_tokens"].sum()))
             if time.time() - last_log >= cfg.log_every_s:

@@ -39,7 +39,8 @@ from selfrevision.sim.traces import predict_paths, score_trace_steps
 def _plans(engine, cases: list[Case], scene_images: dict, cfg: EmbodiedSuiteConfig, method: str) -> list[str]:
     loop = cfg.loop.model_copy(update={"strategy": method})
     examples = [LoopExample(case.case_id, scene_images[case.scene.name],
-                            cfg.request_template.format(goal=case.user_input, items=case.items)) for case in cases]
+                            cfg.request_template.format(goal=case.user_input, items=case.items), case.items)
+                for case in cases]
     results = {r.example_id: r for r in run_examples(engine, examples, loop)}
     return [results[c.case_id].final_plan or "" for c in cases]
 

@@ -10,8 +10,11 @@ Stages, one concern each:
    decided here and never reach a model.
 3. :class:`ModelStage` (one actor pool per model, sized and resourced by its model config): the
    VLM filter and/or goal generation, whichever steps that model serves. When the filter and the
-   goals use the same model, one pool runs both, so the model is loaded once and goal generation
-   runs on the images the filter kept, in the same call. Rows already decided pass through.
+   goals use the same model, one pool runs both, so the model is loaded once and an image the
+   filter kept goes on to goal generation as soon as its own verdict is in. The stage is async:
+   every pending image of a batch is its own coroutine on the engine's per-request path, and a
+   replica works on ``max_concurrent_batches`` batches at once, so an API teacher keeps its
+   request lanes busy. Rows already decided pass through.
 
 The dataset yields one row per image (:data:`selfrevision.prepare.records.ROW_SCHEMA`); the
 driver (:mod:`pipelines.prepare_job`) writes decisions and pairs from that stream.
@@ -19,8 +22,8 @@ driver (:mod:`pipelines.prepare_job`) writes decisions and pairs from that strea
 
 from __future__ import annotations
 
+import asyncio
 import json
-from collections.abc import Callable
 from typing import Any
 
 import pyarrow as pa
@@ -28,10 +31,10 @@ import ray
 import ray.data
 from PIL import Image
 
-from pipelines.actor_pool import model_pool
+from pipelines.actor_pool import EngineFactory, model_pool
 from selfrevision.config.schema import ModelConfig
 from selfrevision.data.images import ImageError, read_image_bytes
-from selfrevision.engines import Engine, build_engine
+from selfrevision.engines import build_engine
 from selfrevision.prepare.calls import ask
 from selfrevision.prepare.checks import check_image, model_image_bytes, open_model_image
 from selfrevision.prepare.config import ChecksConfig, FilterConfig, GoalsConfig, PrepareConfig, SourceConfig
@@ -41,8 +44,6 @@ from selfrevision.prepare.goals import goal_pair_id, parse_goals
 from selfrevision.prepare.records import ERROR, FILTERED, KEPT, PENDING, decide, new_row, to_table
 from selfrevision.prepare.sources import CANDIDATE_SCHEMA, Listing, image_id, parquet_image
 from selfrevision.prompts import get_prompt
-
-EngineFactory = Callable[[ModelConfig], Engine]
 
 
 def current_node_id() -> str:
@@ -123,94 +124,92 @@ class ModelStage:
         self.engine = (engine_factory or build_engine)(self.model)
         self.node_id = current_node_id()
 
-    def __call__(self, batch: pa.Table) -> pa.Table:
+    async def __call__(self, batch: pa.Table) -> pa.Table:
         rows = batch.to_pylist()
-        pending = [r for r in rows if r["status"] == PENDING]
-        # Each pending image is decoded once, for every step this model serves.
-        images = [(r["image_id"], open_model_image(r["model_image"])) for r in pending]
-        if "filter" in self.steps:
-            self.run_filter(pending, images)
-            still = [i for i, r in enumerate(pending) if r["status"] == PENDING]
-            pending, images = [pending[i] for i in still], [images[i] for i in still]
-        if "goals" in self.steps:
-            self.run_goals(pending, images)
+        await asyncio.gather(*(self.process(row) for row in rows if row["status"] == PENDING))
         return to_table(rows)
 
-    def run_filter(self, rows: list[dict], images: list[tuple[str, Image.Image]]) -> None:
-        """Filter ``rows``; ``images`` holds each row's ``(image_id, decoded model image)``."""
+    async def process(self, row: dict) -> None:
+        """Run this model's steps on one pending image (decoded once for all of them)."""
+        image = open_model_image(row["model_image"])
+        if "filter" in self.steps:
+            await self.run_filter(row, image)
+        if "goals" in self.steps and row["status"] == PENDING:
+            await self.run_goals(row, image)
+
+    async def run_filter(self, row: dict, image: Image.Image) -> None:
         keep_if = self.filter.keep_if
-        outcomes = ask(
+        outcome = await ask(
             self.engine,
-            images,
+            row["image_id"],
+            image,
             self.filter_prompt.render(),
             self.filter,
             lambda text: parse_filter_reply(text, keep_if),
             self.seed,
             "filter",
         )
-        for row, outcome in zip(rows, outcomes):
-            verdict = outcome.parsed.value if isinstance(outcome.parsed.value, dict) else None
-            row.update(
-                filter_reply=outcome.reply,
-                filter_attempts=outcome.attempts,
-                filter_prompt_tokens=outcome.prompt_tokens,
-                filter_completion_tokens=outcome.completion_tokens,
-                filter_model=self.model.name,
-                filter_prompt=self.filter_prompt.id,
-                node_id=self.node_id,
-                filter_verdict=json.dumps(verdict) if verdict is not None else None,
-            )
-            if outcome.engine_error:
-                decide(row, ERROR, "filter", ["engine_error"], outcome.engine_error)
-            elif outcome.ok:
-                decision = filter_decision(verdict, keep_if)
-                if not decision.keep:
-                    decide(row, FILTERED, "filter", decision.reasons)
-            elif self.filter.on_invalid == "error":
-                decide(row, ERROR, "filter", ["filter_invalid_reply"], outcome.parsed.error)
-            elif self.filter.on_invalid == "filter":
-                decide(row, FILTERED, "filter", ["filter_invalid_reply"])
-            else:  # keep: on to goal generation, with the reason noted
-                row["reasons"] = [*row["reasons"], "filter_invalid_reply"]
+        verdict = outcome.parsed.value if isinstance(outcome.parsed.value, dict) else None
+        row.update(
+            filter_reply=outcome.reply,
+            filter_attempts=outcome.attempts,
+            filter_prompt_tokens=outcome.prompt_tokens,
+            filter_completion_tokens=outcome.completion_tokens,
+            filter_model=self.model.name,
+            filter_prompt=self.filter_prompt.id,
+            node_id=self.node_id,
+            filter_verdict=json.dumps(verdict) if verdict is not None else None,
+        )
+        if outcome.engine_error:
+            decide(row, ERROR, "filter", ["engine_error"], outcome.engine_error)
+        elif outcome.ok:
+            decision = filter_decision(verdict, keep_if)
+            if not decision.keep:
+                decide(row, FILTERED, "filter", decision.reasons)
+        elif self.filter.on_invalid == "error":
+            decide(row, ERROR, "filter", ["filter_invalid_reply"], outcome.parsed.error)
+        elif self.filter.on_invalid == "filter":
+            decide(row, FILTERED, "filter", ["filter_invalid_reply"])
+        else:  # keep: on to goal generation, with the reason noted
+            row["reasons"] = [*row["reasons"], "filter_invalid_reply"]
 
-    def run_goals(self, rows: list[dict], images: list[tuple[str, Image.Image]]) -> None:
-        """Generate goals for ``rows``; ``images`` as for :meth:`run_filter`."""
+    async def run_goals(self, row: dict, image: Image.Image) -> None:
         n = self.goals.requests_per_image
-        outcomes = ask(
+        outcome = await ask(
             self.engine,
-            images,
+            row["image_id"],
+            image,
             self.goal_prompt.render(),
             self.goals,
             lambda text: parse_goals(text, n),
             self.seed,
             "goals",
         )
-        for row, outcome in zip(rows, outcomes):
-            row.update(
-                goal_reply=outcome.reply,
-                goal_attempts=outcome.attempts,
-                goal_prompt_tokens=outcome.prompt_tokens,
-                goal_completion_tokens=outcome.completion_tokens,
-                goal_model=self.model.name,
-                goal_prompt=self.goal_prompt.id,
-                node_id=self.node_id,
-            )
-            if outcome.ok:
-                row["goals"] = [
-                    {
-                        "index": g.index,
-                        "pair_id": goal_pair_id(row["image_id"], self.goal_prompt.id, g.index),
-                        "request": g.request,
-                        "reference_plan": g.reference_plan,
-                        "robot_response": g.robot_response,
-                    }
-                    for g in outcome.parsed.value
-                ]
-                row["n_pairs"] = len(row["goals"])
-                decide(row, KEPT, "goals", row["reasons"])
-            else:
-                reason = "engine_error" if outcome.engine_error else "goals_invalid_reply"
-                decide(row, ERROR, "goals", [reason], outcome.engine_error or outcome.parsed.error)
+        row.update(
+            goal_reply=outcome.reply,
+            goal_attempts=outcome.attempts,
+            goal_prompt_tokens=outcome.prompt_tokens,
+            goal_completion_tokens=outcome.completion_tokens,
+            goal_model=self.model.name,
+            goal_prompt=self.goal_prompt.id,
+            node_id=self.node_id,
+        )
+        if outcome.ok:
+            row["goals"] = [
+                {
+                    "index": g.index,
+                    "pair_id": goal_pair_id(row["image_id"], self.goal_prompt.id, g.index),
+                    "request": g.request,
+                    "reference_plan": g.reference_plan,
+                    "robot_response": g.robot_response,
+                }
+                for g in outcome.parsed.value
+            ]
+            row["n_pairs"] = len(row["goals"])
+            decide(row, KEPT, "goals", row["reasons"])
+        else:
+            reason = "engine_error" if outcome.engine_error else "goals_invalid_reply"
+            decide(row, ERROR, "goals", [reason], outcome.engine_error or outcome.parsed.error)
 
 
 def model_groups(cfg: PrepareConfig) -> list[tuple[ModelConfig, list[str]]]:

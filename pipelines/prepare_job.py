@@ -29,7 +29,6 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
-from tqdm import tqdm
 
 from pipelines.prepare import EngineFactory, build_dataset
 from selfrevision.io import ShardWriter, deduplicate_shards, list_shards, read_shards, scan_done_ids
@@ -38,6 +37,7 @@ from selfrevision.prepare.config import PrepareConfig
 from selfrevision.prepare.records import DECISION_SCHEMA, ERROR, FILTERED, KEPT, PAIR_SCHEMA, pair_rows
 from selfrevision.prepare.select import category_counts, select_images, wanted_categories
 from selfrevision.prepare.sources import list_candidates, open_input
+from selfrevision.progress import Progress
 from selfrevision.runtime import RunContext, conf_dir, init_ray
 from selfrevision.tracking import Tracker
 
@@ -258,20 +258,16 @@ def run_prepare(
         init_ray(cfg)
         dataset = build_dataset(cfg, todo, listing, engine_factory)
         with (
-            tqdm(total=todo.num_rows, desc="prepare", unit="img", disable=not cfg.progress) as bar,
+            Progress("prepare", todo.num_rows, "img", cfg.log_every_s, bar=cfg.progress) as progress,
             contextlib.closing(writer),  # a failing run still writes what it decided
         ):
             for batch in dataset.iter_batches(batch_size=None, batch_format="pyarrow"):
                 rows = batch.drop_columns(["model_image"]).to_pylist()
                 writer.add(rows)
+                errors_before = stats.status[ERROR]
                 stats.add(rows)
-                bar.update(len(rows))
-                bar.set_postfix(
-                    kept=stats.status[KEPT],
-                    filtered=stats.status[FILTERED],
-                    errors=stats.status[ERROR],
-                    refresh=False,
-                )
+                progress.update(len(rows), errors=stats.status[ERROR] - errors_before,
+                                kept=stats.status[KEPT], filtered=stats.status[FILTERED])
                 if time.time() - last_log >= cfg.log_every_s:
                     last_log = time.time()
                     tracker.log(stats.metrics(cfg))

@@ -19,6 +19,7 @@ from typing import Any
 
 from selfrevision.config.errors import ConfigError
 from selfrevision.io.filesystems import is_remote
+from selfrevision.models.tiny import resolve_model_path
 from selfrevision.runtime import RunContext, conf_dir, init_ray
 from selfrevision.train.checkpoint import export_hf_checkpoint
 from selfrevision.train.config import TrainConfig
@@ -112,6 +113,9 @@ def run_train(cfg: TrainConfig, ctx: RunContext) -> dict[str, Any]:
 
     splits = load_splits(cfg)
     deepspeed = deepspeed_config(cfg.optim.deepspeed)
+    # A `tiny:` model is built here, before any worker needs it: a worker of rank > 0 cannot build it,
+    # since save_pretrained writes nothing outside rank 0 once torch.distributed is up.
+    resolve_model_path(cfg.model_cfg.path)
     print(f"train: {splits.counts['train']} train / {splits.counts['dev']} dev examples from {splits.shards} "
           f"(keep={cfg.data.keep}, prompt={splits.spec.prompt_format})", flush=True)
     # Ray Train re-routes print() in workers through a logger, which doubles every console line and

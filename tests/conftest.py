@@ -16,6 +16,9 @@ import pytest
 from PIL import Image, ImageDraw
 
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+# A test reaches only the Ray clusters it starts: a RAY_ADDRESS from the shell (or from a `ray job
+# submit` wrapping pytest) would send every job under test to that cluster instead.
+os.environ.pop("RAY_ADDRESS", None)
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -26,11 +29,40 @@ def selfrevision_cache(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def reference_data() -> Path:
-    """The published reference CSVs and images: ``shared/reference-data`` beside the checkout (skips when absent)."""
-    root = Path(__file__).resolve().parents[2] / "shared" / "reference-data"
-    if not root.is_dir():
-        pytest.skip(f"{root} is not beside this checkout")
+def reference_data(tmp_path_factory) -> Path:
+    """A folder in the layout of the authors' ``validation-data/`` release (what
+    ``python -m selfrevision.data.reference fetch`` writes), made here: the published CSV columns and
+    row counts with the ``YOUR_PATH/`` placeholder, the 14 block goals x 5 scenes, and drawn images."""
+    import csv
+
+    from selfrevision.data.demo import BLOCK_GOALS
+
+    root = tmp_path_factory.mktemp("reference-data")
+    (root / "block_images").mkdir()
+    (root / "hamster_eval_images").mkdir()
+    colours = [(220, 40, 40), (240, 200, 30), (240, 120, 170), (40, 90, 220), (40, 170, 60)]
+    scenes = [f"place-blocks_{i}" for i in range(5)] + [f"place-blocks_8_{i}" for i in range(5)]
+    for seed, name in enumerate(scenes):
+        _scene((96, 96), (150, 150, 150), colours[seed % 5:] + colours[:seed % 5]).save(
+            root / "block_images" / f"{name}.png")
+    items = "red block, yellow block, pink block, blue block, and green block"
+    with open(root / "block_eval.csv", "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["User_Input", "Image_Path", "items"])
+        for name in scenes[:4] + scenes[-1:]:
+            writer.writerows([goal, f"YOUR_PATH/block_images/{name}.png", items] for goal in BLOCK_GOALS)
+    with open(root / "vlm_dev_100.csv", "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["", "Unnamed: 0", "Image_Path", "User_Input", "High_Level_Plan", "Robot_Response"])
+        writer.writerows([i, i, f"YOUR_PATH/places/places_val_large/Places365_val_{i:08d}.jpg",
+                          f"Can you bring me item {i}?", f"1. Find item {i} |2. Pick it up |3. Bring it",
+                          f"I will bring item {i}."] for i in range(100))
+    with open(root / "hamster_eval.csv", "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["Scene", "User_Input", "Image_Path"])
+        for i in range(12):
+            _scene((80, 60), (90, 60, 30), colours[: 1 + i % 5]).save(root / "hamster_eval_images" / f"task_{i}.jpg")
+            writer.writerow(["kitchen", f"do task {i}", f"YOUR_PATH/hamster_eval_images/task_{i}.jpg"])
     return root
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 import os
 import subprocess
 import sys
@@ -50,6 +51,40 @@ def test_benchmark_job_runs_the_distill_and_efficiency_suites(tmp_path):
     assert loop["engine_calls"] == worker["engine_calls"] == 1 + 3 * 2
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_latency_suite_measures_both_runners_against_the_delayed_server():
+    """The ``latency`` suite's measurement at a tiny scale (24 examples, 8 lanes, 0.1 s median delay);
+    ``jobs/benchmark.py latency`` runs the same at 256 examples, 64 lanes, 0.4 s."""
+    from selfrevision.benchmarks import SUITES, latency
+    from selfrevision.distill import run_examples, run_examples_lockstep
+
+    assert "latency" in SUITES
+    overlapped, stepped = (latency.measure(runner, examples=24, lanes=8, median_s=0.1)
+                           for runner in (run_examples, run_examples_lockstep))
+    assert overlapped["examples"] == stepped["examples"] == 24
+    assert overlapped["errors"] == stepped["errors"] == 0
+    # Replies and delays depend on the request alone: both runners make the same calls, and the
+    # lock-step one waits, at every step, for the slowest of them.
+    assert overlapped["calls"] == stepped["calls"] >= 24 * 4
+    assert overlapped["wall_s"] < stepped["wall_s"]
+    mean = latency.capped_lognormal_mean(0.1, latency.SIGMA, latency.CAP_S)
+    assert overlapped["steady"]["lane_limit_calls_per_s"] == pytest.approx(8 / mean, rel=1e-3)
+    for part in ("steady", "ramp_down", "whole_run"):
+        assert 0 < overlapped[part]["busy_share"] <= 1 and 0 < stepped[part]["busy_share"] <= 1
+    assert overlapped["whole_run"]["calls"] == overlapped["calls"]
+
+
+def test_capped_lognormal_mean_matches_sampling():
+    from statistics import NormalDist
+
+    from selfrevision.benchmarks.latency import capped_lognormal_mean
+
+    draws = [min(0.4 * math.exp(0.6 * NormalDist().inv_cdf((i + 0.5) / 20000)), 1.0) for i in range(20000)]
+    assert capped_lognormal_mean(0.4, 0.6, 1.0) == pytest.approx(sum(draws) / len(draws), rel=1e-3)
+    assert capped_lognormal_mean(0.4, 0.6, 5.0) == pytest.approx(0.4 * math.exp(0.18), rel=1e-3)
+
+
 def load_gpu_script():
     spec = importlib.util.spec_from_file_location("gpu_bench", REPO / "infra" / "gpu" / "bench.py")
     module = importlib.util.module_from_spec(spec)
@@ -81,3 +116,38 @@ def test_gpu_script_dry_run_on_the_tiny_model(tmp_path, capsys):
     loop = result["loop"]
     assert loop["same_outputs"] is True and loop["examples"] == 2 and loop["ratio"] > 0
     assert loop["images_processed_per_run"] == {"platform": 2, "reference": loop["calls"]}
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(420)
+def test_overhead_suite_at_a_tiny_scale():
+    """Both jobs with the instant engine double: every item accounted for, shards and resume scan."""
+    from selfrevision.benchmarks import overhead
+
+    report = overhead.run(scale=0.001)  # distill over 20 and 160 examples, prepare over 160 images
+    assert set(report["distill"]) == {"20", "160"}
+    for n, run in report["distill"].items():
+        assert run["done"] == int(n) and run["errors"] == 0 and run["calls_per_example"] == 4  # crv, accepted
+        assert run["resume_ids"] == int(n) and run["shards"]["count"] >= int(n) // 64 and run["resume_scan_s"] >= 0
+        assert run["peak_rss"]["total_mb"] > run["peak_rss"]["driver_mb"] > 0
+    prepare = report["prepare"]
+    assert prepare["kept"] + prepare["filtered"] + prepare["errors"] == prepare["images"] == 160
+    assert prepare["pairs"] == 3 * prepare["kept"] and prepare["shards"]["pairs"]["count"] >= 1
+    assert set(report["meets_target"]) == set(report["targets"]) == set(report["figures"])
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(420)
+def test_latency_through_the_distill_job_at_a_tiny_scale():
+    """The delayed server through the whole job, both contenders; lane shares are shares."""
+    from selfrevision.benchmarks import latency_job
+
+    report = latency_job.run(scale=8 / latency_job.EXAMPLES)
+    for name in ("job", "one_batch"):
+        run = report[name]
+        assert run["examples"] == 8 and run["errors"] == 0 and run["calls"] >= 8 * 4
+        for window in ("steady", "ramp_down", "whole_run"):
+            assert 0 <= run[window]["busy_share"] <= 1
+        assert run["whole_run"]["calls"] == run["calls"]
+    # One batch of 16 at a time can never hold more than 16 of the 64 lanes.
+    assert report["one_batch"]["whole_run"]["busy_share"] <= 16 / 64

@@ -1,5 +1,6 @@
 """The jobs on a real multi-node Ray cluster (``infra/local-cluster.sh``: a head and two worker
-nodes, each its own ``ray start`` with 1 CPU), submitted with ``ray job submit --working-dir .``.
+nodes, three for the node-loss test, each its own ``ray start`` with 1 CPU), submitted with
+``ray job submit --working-dir .``.
 
 Placement: each model actor asks for 0.6 CPU, so two replicas never share a node, and the third
 node keeps a whole CPU free for the one-CPU file-listing task Ray Data runs for a parquet input
@@ -129,16 +130,17 @@ def wait_for_worker_rows(cluster: Cluster, submission: str, shards: Path, worker
 @pytest.mark.slow
 @pytest.mark.timeout(540)
 def test_killing_a_worker_node_mid_run_loses_and_duplicates_nothing(tmp_path, tiny_qwen_path):
-    """A busy worker node's raylet and every process it started are SIGKILLed mid-run. Expected: Ray
-    Data restarts the lost actor where there is room, reruns what it had not finished, and the same
-    submission finishes. Also accepted (the platform's other recovery path): the run fails or stalls
-    with the node, and resubmitting it under the same run name, on the nodes left, resumes it. Either
-    way every example ends in the shards exactly once."""
+    """A busy worker node's raylet and every process it started are SIGKILLed mid-run, on a cluster
+    that keeps room after the loss: a head and three workers (1 CPU each) for two replicas, so one
+    node is left free for the restarted actor and another for Ray Data's one-CPU steps, which
+    recompute the blocks lost with the node (infra/README.md, "Node failures"). The documented
+    recovery is asserted: the same submission finishes, with no resubmission, and every example
+    ends in the shards exactly once."""
     out = tmp_path / "runs"
     n = 12
     pairs = write_pairs(tmp_path, n)
     shards = out / "crash" / MODEL / "shards"
-    with local_cluster(head_cpus=1, workers=2, worker_cpus=1) as cluster:
+    with local_cluster(head_cpus=1, workers=3, worker_cpus=1) as cluster:
         workers = cluster.node_ids("worker")
         job = cluster.submit(*distill_args(out, pairs, "crash", replicas=2, num_cpus=0.6), wait=False,
                              env_vars=WHOLE_POOL)
@@ -147,15 +149,8 @@ def test_killing_a_worker_node_mid_run_loses_and_duplicates_nothing(tmp_path, ti
         killed = cluster.kill_node(victim)
         assert before < n, "the kill must land midway for this test to mean anything"
         assert len(killed) >= 4  # the raylet, its two agents, the actor's worker process
-        status = cluster.wait(job, timeout=200)
-        recovery = "the same submission finished"
-        if status != "SUCCEEDED":
-            print(f"first submission: {status}\n{cluster.logs(job)[-3000:]}")
-            cluster.stop(job)
-            cluster.wait(job, timeout=60)
-            # Two nodes are left: one replica, so the other keeps a CPU for Ray Data's own steps.
-            cluster.submit(*distill_args(out, pairs, "crash", replicas=1, num_cpus=0.6), timeout=240)
-            recovery = "resubmitted"
+        status = cluster.wait(job, timeout=300)
+        assert status == "SUCCEEDED", f"the submission did not survive the node: {status}\n{cluster.logs(job)[-4000:]}"
     rows = assert_exactly_once(shards, n)
     # A writer killed mid-write leaves its temporary file; readers skip it, and the next run of
     # this run name removes it before it starts.
@@ -164,7 +159,7 @@ def test_killing_a_worker_node_mid_run_loses_and_duplicates_nothing(tmp_path, ti
     assert victim in by_node and len(by_node) >= 2, "rows written before the kill keep the dead node's id"
     summary = json.loads((out / "crash" / "summary.json").read_text())
     model = summary["models"][MODEL]
-    assert summary["status"] == "ok" and model["done"] == n
-    print(f"{recovery}: killed {len(killed)} processes of node {victim[:8]} after {before}/{n} shards; "
-          f"rows by node {model['nodes']}; duplicates removed {model['duplicates_removed']}; "
+    assert summary["status"] == "ok" and model["done"] == n and model["processed_this_run"] == n
+    print(f"killed {len(killed)} processes of node {victim[:8]} after {before}/{n} shards; the same submission "
+          f"finished; rows by node {model['nodes']}; duplicates removed {model['duplicates_removed']}; "
           f"temporaries left {len(temporaries(shards))}")

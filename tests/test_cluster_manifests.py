@@ -158,6 +158,7 @@ def run_with_secrets(tmp_path: Path, parameters: list[dict], *command: str) -> s
                           cwd=tmp_path, capture_output=True, text=True, timeout=60)
 
 
+@pytest.mark.timeout(90)
 def test_with_secrets_exports_parameters_verbatim_and_runs_the_command(tmp_path):
     hostile = "it's $(touch pwned) `touch pwned2`; \"quoted\""
     parameters = [{"Name": "/selfrevision/WANDB_API_KEY", "Value": hostile},

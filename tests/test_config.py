@@ -77,6 +77,7 @@ def test_nested_sections_are_strict():
         Section(b=2)
 
 
+@pytest.mark.timeout(150)
 def test_job_exits_2_with_clear_message_and_writes_config(tmp_path):
     """The contract every job follows, exercised through a real job script."""
     bad = subprocess.run(

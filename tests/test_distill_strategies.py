@@ -10,7 +10,8 @@ from PIL import Image
 
 from selfrevision.config import ConfigError
 from selfrevision.config.loader import load_config
-from selfrevision.distill import LoopConfig, LoopExample, LoopResult, run_examples
+from selfrevision.distill import LoopConfig, LoopExample, LoopResult, run_examples, run_examples_lockstep
+from selfrevision.prompts import get_prompt
 from tests.fakes.scripted_engine import ScriptedCall, ScriptedEngine
 
 P0 = "<plan>1. p0 step</plan>"
@@ -36,7 +37,9 @@ def example(request: str = "Wipe the table", example_id: str = "ex0", color=(200
 
 
 def run_one(engine: ScriptedEngine, **cfg) -> LoopResult:
-    (result,) = run_examples(engine, [example()], LoopConfig(**cfg))
+    """One example through the lock-step runner, whose engine batches are exactly the strategy's
+    steps (the async runner's equivalence with it is tested in test_distill_runner.py)."""
+    (result,) = run_examples_lockstep(engine, [example()], LoopConfig(**cfg))
     return result
 
 
@@ -340,12 +343,12 @@ def test_seeds_are_reproducible_and_differ_between_examples_and_calls():
 
 def test_every_call_shows_the_same_image_first_then_the_prompt():
     engine = ScriptedEngine(script(verify="yes"))
-    run_one(engine, system_prompt="You plan for robots.")
+    run_one(engine, system_prompt="system@authors-v1")
     keys = {key for c in engine.calls for key in c.image_keys}
     assert len(keys) == 1
     for call in engine.calls:
         system, user = call.messages
-        assert system == {"role": "system", "content": "You plan for robots."}
+        assert system == {"role": "system", "content": get_prompt("system@authors-v1").text}
         assert [p["type"] for p in user["content"]] == ["image", "text"]
 
 
@@ -384,3 +387,75 @@ def test_bad_loop_configs_are_config_errors(overrides, message):
 
     with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
         load_config(Job, None, overrides)
+
+
+# --- loop.parsing: reference, p0 retries, system prompts, +#Inf ---------------------------
+
+
+@pytest.mark.parametrize("parsing, accepted", [("tolerant", True), ("reference", False)])
+def test_a_verify_answer_with_yes_after_the_first_word_is_yes_only_when_tolerant(parsing, accepted):
+    engine = ScriptedEngine(script(verify="I think yes"))
+    result = run_one(engine, parsing=parsing, revisions_per_round=1, max_rounds=1)
+    assert result.improved is accepted
+    assert result.final_plan == ("1. rev1" if accepted else "1. p0 step")
+    assert result.trace[-1].parse_ok  # both readers read an answer: they differ in what it means
+
+
+@pytest.mark.parametrize("parsing, verified", [("tolerant", True), ("reference", False)])
+def test_a_numbered_revision_without_tags_counts_only_when_tolerant(parsing, verified):
+    engine = ScriptedEngine(script(revise="1. Wipe the table\n2. Dry it", verify="yes"))
+    result = run_one(engine, parsing=parsing, revisions_per_round=1, max_rounds=1)
+    assert ("verify" in result.stages) is verified
+    assert result.improved is verified
+    if not verified:
+        assert result.trace[2].flag == "unparsed_revision"
+
+
+def test_reference_parsing_retries_an_unparseable_p0_five_times_greedily_then_uses_it_raw():
+    engine = ScriptedEngine(script(initial_plan="Sure! Wipe the table."))
+    result = run_one(engine, strategy="p0", parsing="reference")
+    assert result.stages == ["initial_plan"] * 5
+    assert all(c.sampling.temperature == 0 and c.sampling.seed is None for c in engine.calls)
+    assert [s.attempt for s in result.trace] == [1, 2, 3, 4, 5]
+    assert result.final_plan == "Sure! Wipe the table." and result.p0_parsed is False
+    assert result.extra_calls == 0  # p0 tries are the base plan (the published count skips them too)
+    # a try that parses ends the retries; tolerant reading (and p0_retries=0) asks once
+    engine = ScriptedEngine(script(initial_plan=["no plan here", P0]))
+    assert run_one(engine, strategy="p0", parsing="reference").stages == ["initial_plan"] * 2
+    for cfg in ({"parsing": "tolerant"}, {"parsing": "reference", "p0_retries": 0}):
+        engine = ScriptedEngine(script(initial_plan="no plan here"))
+        assert run_one(engine, strategy="p0", **cfg).stages == ["initial_plan"]
+
+
+@pytest.mark.parametrize("parsing", ["tolerant", "reference"])
+def test_empty_critique_and_empty_verify_are_flagged_failures_not_crashes(parsing):
+    engine = ScriptedEngine(script(critique=["", CRITIQUE], verify=""))
+    result = run_one(engine, strategy="crv_reference", parsing=parsing, revisions_per_round=2, max_rounds=1)
+    flags = [s.flag for s in result.trace if s.flag]
+    assert flags == ["empty_critique", "verify_unparsed"]
+    # attempt 2 is verified against the incumbent (p0), which it does not beat: no verify_p0
+    assert result.stages == ["initial_plan", "critique", "critique", "revise", "verify"]
+    assert result.error is None and result.final_plan == "1. p0 step"
+
+
+def test_untagged_critique_is_used_whole_in_reference_mode():
+    engine = ScriptedEngine(script(critique="The plan forgets the sponge.", verify="yes"))
+    run_one(engine, parsing="reference", revisions_per_round=1, max_rounds=1)
+    assert "Feedback: \"The plan forgets the sponge.\"" in engine.calls[2].prompt
+
+
+def test_extra_calls_count_every_call_beyond_the_base_plan():
+    engine = ScriptedEngine(script(select_best="2"))
+    assert run_one(engine, strategy="best_of_n").extra_calls == 6  # 5 samples + 1 selection
+    engine = ScriptedEngine(script(verify=["no", "yes"]))
+    best = run_one(engine, strategy="crv_reference", revisions_per_round=2, early_stop=True)
+    assert best.n_calls == 7 and best.extra_calls == 6  # the paper's +#Inf for SelfReVision
+    assert run_one(ScriptedEngine(script()), strategy="p0").extra_calls == 0
+    assert run_one(ScriptedEngine(script(fewshot_plan="1. Wipe")), strategy="p0_fewshot").extra_calls == 0
+
+
+def test_system_prompt_names_a_system_template():
+    assert LoopConfig(system_prompt="system@authors-v1").system_prompt == "system@authors-v1"
+    for bad in ("verify@paper-v1", "You are a robot."):
+        with pytest.raises(ValueError, match="system_prompt"):
+            LoopConfig(system_prompt=bad)

@@ -243,7 +243,10 @@ def test_two_datasets_generated_and_checkpoint_plans_and_rubric_scores(tmp_path,
         (["comparisons=[{target: nope, baseline: 'm:p0'}]"], "nope"),
     ],
 )
-def test_configuration_errors_exit_2_with_a_reason(tmp_path, capsys, args, message):
+def test_configuration_errors_exit_2_with_a_reason(tmp_path, capsys, monkeypatch, args, message):
+    # A key for the default judge, so the fail-fast key check (tests/test_job_cli.py) lets each case
+    # reach the error it is about; no case gets as far as calling the judge.
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-not-used")
     run = make_distill_run(tmp_path / "run", n=2)
     argv = [f"input={run}", f"output_dir={tmp_path}", "wandb.mode=disabled", *args]
     if args[0].startswith("input="):

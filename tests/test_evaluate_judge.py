@@ -11,14 +11,17 @@ from PIL import Image
 from selfrevision.engines import SamplingParams
 from selfrevision.evaluate.cache import RecordCache
 from selfrevision.evaluate.calls import Asker
+from selfrevision.evaluate.config import JudgeConfig
 from selfrevision.evaluate.judge import (
     CRITERIA,
     PairTask,
     PairwiseJudge,
     RubricJudge,
     RubricTask,
+    clean_plan_reference,
     normalize_label,
     parse_pairwise,
+    parse_pairwise_reference,
     parse_rubric,
 )
 from selfrevision.evaluate.sources import Example, ImageStore
@@ -278,3 +281,31 @@ def test_rubric_scores_each_plan_with_numbered_steps(examples):
     assert [a.values["Overall"] for a in answers] == [4.0, 1.0]
     assert '"high_level_plan": ["1. Walk to the table", "2. Pick up the red cup"' in engine.calls[0].prompt
     assert set(answers[0].values) == set(CRITERIA)
+
+
+# --- judge.parsing: reference (the published judge's reading) ------------------------------
+
+
+def test_reference_reading_takes_exactly_a_or_b_and_strict_json():
+    reply = json.dumps({"Coverage": "A", "Ordering": "B", "Completeness": "a", "Image-Grounded": "Plan B",
+                        "Overall": "Tie"})
+    assert parse_pairwise_reference(reply) == (
+        {"Coverage": "A", "Ordering": "B", "Completeness": "Tie", "Image-Grounded": "Tie", "Overall": "Tie"}, True)
+    assert parse_pairwise_reference('{"Coverage": "A"}')[0]["Overall"] == "Tie"  # a missing key is a tie
+    for chatty in ("Verdict: " + reply, "```json\n" + reply + "\n```", "", "[1, 2]"):
+        labels, ok = parse_pairwise_reference(chatty)
+        assert not ok and set(labels.values()) == {None}  # unparsed, where the tolerant reader reads them
+    assert parse_pairwise("Verdict: " + reply)[1]
+
+
+def test_reference_cleanup_of_plans_before_judging():
+    assert clean_plan_reference("Thinking...</think><plan>1. Go\n2. Take</plan>") == "1. Go\n2. Take"
+    assert clean_plan_reference("Go to the sink | Wash the cup") == "Go to the sink\nWash the cup"
+    assert clean_plan_reference("1. Go</plan>\nDone.") == "Done."  # the published split keeps the last part
+    assert clean_plan_reference("<plan></plan>") == ""
+
+
+def test_a_judge_temperature_left_to_the_api_needs_the_openai_engine():
+    assert JudgeConfig(temperature=None).temperature is None
+    with pytest.raises(ValueError, match="temperature: null"):
+        JudgeConfig(engine="transformers", temperature=None)

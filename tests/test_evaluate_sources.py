@@ -147,3 +147,23 @@ def test_a_checkpoint_without_its_prompt_metadata_is_a_config_error(tmp_path, sc
     source = CheckpointSource(model=ModelConfig(path=str(tmp_path / "no-meta")))
     with pytest.raises(ConfigError, match="selfrevision.json"):
         generated_plans(source, "sft", evalset, RecordCache(None), batch_size=4)
+
+
+def test_extra_calls_are_the_calls_beyond_the_base_plan_read_from_the_trace(tmp_path, scenes):
+    """+#Inf: best-of-N's 5 samples + 1 selection are all extra (6), a p0 and its retries are not."""
+    def trace(*stages):
+        return json.dumps([{"index": i, "stage": s} for i, s in enumerate(stages)])
+
+    run = tmp_path / "run"
+    bon = trace(*["sample"] * 5, "select_best")
+    crv = trace(*["initial_plan"] * 2, "critique", "revise", "critique", "revise", "verify", "verify_p0")
+    ShardWriter(str(run / "m" / "shards")).write(
+        [{**row, "strategy": "best_of_n", "n_calls": 6, "trace": bon} for row in shard_rows(scenes)]
+        + [{**row, "example_id": f"c{i}", "strategy": "crv_reference", "n_calls": 8, "trace": crv}
+           for i, row in enumerate(shard_rows(scenes))]
+    )
+    evalset = load_evalset(DatasetConfig(name="d", input=str(run)), ImageStore())
+    best = distill_plans(DistillSource(model="m", strategy="best_of_n"), evalset)
+    assert set(best.extra_calls.values()) == {6.0}
+    reference = distill_plans(DistillSource(model="m", strategy="crv_reference"), evalset)
+    assert set(reference.extra_calls.values()) == {6.0}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import math
 import threading
@@ -161,6 +162,35 @@ def test_concurrency_is_bounded_and_order_preserved(api_key):
     assert server.max_in_flight == 3
 
 
+@pytest.mark.timeout(60)
+def test_awaited_requests_fill_every_lane_from_any_event_loop(api_key):
+    def responder(request):
+        return Reply(200, f"answer to {request.texts()[0]}", delay_s=0.1)
+
+    async def ask_all(engine, prompts):
+        return await asyncio.gather(*(engine.generate_async(ask(p)) for p in prompts))
+
+    with FakeOpenAIServer(responder) as server, make_engine(server, max_concurrency=8) as engine:
+        gens = asyncio.run(ask_all(engine, [f"q{i}" for i in range(16)]))
+        # A second event loop (the sync runner makes one per call) reaches the same engine.
+        again = asyncio.run(ask_all(engine, ["last"]))
+    assert [g.text for g in gens] == [f"answer to q{i}" for i in range(16)]
+    assert again[0].text == "answer to last"
+    assert server.max_in_flight == 8  # every lane busy at once, never more
+
+
+@pytest.mark.timeout(60)
+def test_awaited_scoring_retries_and_raises_like_the_batched_call(api_key):
+    top = chat_completion("Yes", top_logprobs={"Yes": -0.1, "No": -2.0})
+    script = [(503, "busy", {"Retry-After": "0"}), top, (400, "bad")]
+    with FakeOpenAIServer(replies=script) as server, make_engine(server) as engine:
+        scores = asyncio.run(engine.score_choices_async(ask("is it?"), ["yes", "no"]))
+        with pytest.raises(EngineError, match="HTTP 400"):
+            asyncio.run(engine.score_choices_async(ask("is it?"), ["yes", "no"]))
+    assert scores.best == "yes" and len(server.requests) == 3
+    assert (engine.usage.calls, engine.usage.retries, engine.usage.errors) == (2, 1, 1)
+
+
 def test_images_are_sent_as_data_urls_encoded_once_per_key(api_key, monkeypatch):
     encoded = []
     monkeypatch.setattr(
@@ -226,7 +256,7 @@ def test_the_key_never_leaks_into_logs_errors_or_reprs(api_key, caplog):
         caplog.text,
         str(scoring_error.value),
         repr(engine),
-        repr(engine._client.headers),
+        repr(engine._client),  # the SDK client holding the key
     ):
         assert KEY not in text  # ...without the key
 
@@ -296,7 +326,7 @@ def test_fake_server_records_concurrent_requests_safely():
     """The fake itself: many clients at once are all recorded and answered."""
     import httpx
 
-    with FakeOpenAIServer(lambda r: Reply(200, "ok", delay_s=0.02)) as server:
+    with FakeOpenAIServer(lambda r: Reply(200, "ok", delay_s=0.3)) as server:  # long enough to overlap under load
 
         def call(i):
             httpx.post(f"{server.base_url}/chat/completions", json={"messages": [{"content": f"{i}"}]})

@@ -12,6 +12,7 @@ from selfrevision.prompts import (
     parse_verify,
     plan_steps,
 )
+from selfrevision.prompts.parsing import parse_critique_reference, parse_plan_reference, parse_verify_reference
 
 
 @pytest.mark.parametrize(
@@ -120,3 +121,74 @@ def test_prompts_are_versioned_and_render():
     assert '"high_level_plan": ["1. a"]' in rubric
     with pytest.raises(ConfigError, match="unknown prompt"):
         get_prompt("critique@v9")
+
+
+# --- parsing: reference (the published code's reading) -----------------------------------
+
+@pytest.mark.parametrize(
+    "text, tolerant, reference",
+    [
+        ("Yes", True, True),
+        ("yes.", True, True),
+        ("**Yes**", True, True),  # letters only: "**yes**" -> "yes"
+        ("I think yes", True, False),  # the first token decides
+        ("Plan 2: yes", True, False),
+        ("Yes, but no", True, True),
+        ("No", False, False),
+        ("yess", None, False),  # tolerant finds no yes/no word: unparsed
+    ],
+)
+def test_verify_first_token_both_ways(text, tolerant, reference):
+    assert parse_verify(text).value is tolerant
+    parsed = parse_verify_reference(text)
+    assert parsed.ok and parsed.value is reference and parsed.method == "first_token"
+
+
+@pytest.mark.parametrize("text", ["", "   \n"])
+def test_verify_reference_empty_is_a_failed_parse_where_the_published_code_crashed(text):
+    parsed = parse_verify_reference(text)
+    assert (parsed.ok, parsed.value, parsed.method) == (False, None, "empty")
+
+
+@pytest.mark.parametrize(
+    "text, tolerant_ok, reference_ok",
+    [
+        ("<plan>1. Go</plan>", True, True),
+        ("1. Go to the sink\n2. Wash the cup", True, False),  # numbered list, no tags
+        ("Go to the sink | Wash the cup", True, False),  # pipes
+        ("<plan>1. Go to the sink\n2. Wash", True, False),  # unclosed (truncated) tag
+        ('{"Plan": "1. Go"}', True, True),
+        ('{"Revised Plan": "1. Go", "Plan": "1. Stay"}', True, True),
+        ('{"steps": ["Go"]}', True, False),  # only "Revised Plan" / "Plan" count
+        ("<PLAN>1. Go</PLAN>", True, False),  # the published tags are lower-case
+    ],
+)
+def test_plan_structures_accepted_both_ways(text, tolerant_ok, reference_ok):
+    assert parse_plan(text).ok is tolerant_ok
+    parsed = parse_plan_reference(text)
+    assert parsed.ok is reference_ok
+    if not reference_ok:
+        assert parsed.value == text.strip()  # the raw text, flagged
+
+
+def test_plan_reference_reads_json_only_when_braces_are_present():
+    # braces anywhere switch the published reader to JSON: a tagged plan with "{...}" fails
+    text = "<plan>1. Put the {red} cup away</plan>"
+    assert parse_plan(text).value == "1. Put the {red} cup away"
+    assert not parse_plan_reference(text).ok
+    assert parse_plan_reference('Here: {"Revised Plan": "1. Go"} done').value == "1. Go"
+
+
+def test_plan_reference_greedy_span_drops_inner_tags():
+    parsed = parse_plan_reference("x <plan>1. A</plan> and <plan>2. B</plan> y")
+    assert (parsed.value, parsed.method) == ("1. A and 2. B", "tags")
+    assert not parse_plan_reference("<plan> </plan>").ok  # empty: a failed parse here
+
+
+def test_critique_reference_untagged_text_is_used_but_flagged_and_empty_fails():
+    assert parse_critique_reference("<critic>1. Too vague</critic>").value == "1. Too vague"
+    raw = parse_critique_reference("The plan misses the cup.")
+    assert (raw.value, raw.ok, raw.method) == ("The plan misses the cup.", False, "raw")
+    for empty in ("", "  ", "<critic> </critic>"):
+        assert parse_critique_reference(empty).method == "empty"
+        assert parse_critique_reference(empty).value == ""

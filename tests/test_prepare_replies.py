@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 
 import pytest
@@ -104,36 +105,33 @@ def test_pair_ids_depend_on_the_slot_not_the_text():
     assert goal_pair_id("img", prompt, 1) != goal_pair_id("img", "goal_generation@project-manipulation-v1", 1)
 
 
-def test_ask_batches_and_retries_only_failed_replies_with_fresh_sampling():
-    replies = {
-        "image_filter": [
-            "no json here",
-            json.dumps(KEEP),
-            "still no json",
-            json.dumps(KEEP),
-            "nope",
-            "nope again",
-        ]
+def test_ask_retries_only_failed_replies_each_image_on_its_own_with_fresh_sampling():
+    # Per image, the replies its attempts get: img0 parses on its second try, img1 at once, img2 never.
+    script = {
+        "img0": ["no json here", json.dumps(KEEP)],
+        "img1": [json.dumps(KEEP)],
+        "img2": ["still no json", "nope", "nope again"],
     }
-    engine = ScriptedEngine(replies)
+    engine = ScriptedEngine(lambda call: script[call.image_keys[0]].pop(0))
     images = [(f"img{i}", Image.new("RGB", (32, 32), (i * 40, 0, 0))) for i in range(3)]
     cfg = FilterConfig(retries=2, temperature=0.0, retry_temperature=0.9)
-    outcomes = ask(
-        engine,
-        images,
-        get_prompt("image_filter").render(),
-        cfg,
-        lambda text: parse_filter_reply(text, RULE),
-        seed=0,
-        stage="filter",
-    )
-    assert [len(b) for b in engine.batches] == [3, 2, 1]  # first all, then only the failures
+
+    async def ask_all():
+        prompt = get_prompt("image_filter").render()
+        return await asyncio.gather(*(
+            ask(engine, ident, image, prompt, cfg, lambda text: parse_filter_reply(text, RULE), seed=0,
+                stage="filter")
+            for ident, image in images
+        ))
+
+    outcomes = asyncio.run(ask_all())
     assert [o.ok for o in outcomes] == [True, True, False]
     assert [o.attempts for o in outcomes] == [2, 1, 3]
-    first, retry = engine.batches[0][0], engine.batches[1][0]
+    assert all(not replies for replies in script.values())  # nobody asked again after a parse
+    calls = {key: [c for c in engine.calls if c.image_keys == [key]] for key in script}
+    first, retry = calls["img0"]
     assert first.sampling.temperature == 0.0 and retry.sampling.temperature == 0.9
     assert first.sampling.seed != retry.sampling.seed
-    assert engine.batches[1][0].image_keys == ["img0"] and engine.batches[2][0].image_keys == ["img2"]
     assert outcomes[2].prompt_tokens == 3 * len(engine.calls[0].prompt.split())
     assert outcomes[2].reply == "nope again"
 
@@ -147,16 +145,17 @@ def test_ask_retries_failed_requests_and_reports_the_engine_error():
             ]
         }
     )
-    outcomes = ask(
+    outcome = asyncio.run(ask(
         engine,
-        [("img", Image.new("RGB", (32, 32)))],
+        "img",
+        Image.new("RGB", (32, 32)),
         get_prompt("goal_generation").render(),
         GoalsConfig(retries=1),
         lambda text: parse_goals(text, 3),
         seed=0,
         stage="goals",
-    )
-    assert outcomes[0].engine_error == "HTTP 400: bad image" and outcomes[0].attempts == 2
+    ))
+    assert outcome.engine_error == "HTTP 400: bad image" and outcome.attempts == 2
 
 
 def test_config_checks_stage_models_and_prompts():

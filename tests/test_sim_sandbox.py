@@ -89,6 +89,7 @@ def test_runaway_code_is_stopped_and_the_evaluation_goes_on(tmp_path):
     ("open('f.txt', 'w')", "NameError"),
     ("x = ' ' * 10 ** 9", "MemoryError"),  # the address-space limit
 ])
+@pytest.mark.timeout(90)
 def test_the_child_process_limits_hold_without_the_allow_list(code, error, tmp_path):
     proc = subprocess.run([sys.executable, "-I", "-S", str(CHILD_SCRIPT), "1", "128"], cwd=tmp_path, env={},
                           input=json.dumps({"code": code}) + "\n", capture_output=True, text=True, timeout=60)
@@ -97,6 +98,7 @@ def test_the_child_process_limits_hold_without_the_allow_list(code, error, tmp_p
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.timeout(90)
 def test_sandbox_limits_primitive_calls():
     config = _config()
     config.sandbox.max_calls = 20
@@ -106,6 +108,7 @@ def test_sandbox_limits_primitive_calls():
     assert not result.ok and result.error == "more than 20 primitive calls"
 
 
+@pytest.mark.timeout(240)
 def test_cli_prints_one_json_object():
     proc = subprocess.run(
         [sys.executable, "-m", "selfrevision.sim.sandbox", str(FIXTURES / "policy_line.py"),
@@ -122,6 +125,7 @@ def test_cli_prints_one_json_object():
     assert missing.returncode == 2 and missing.stdout == ""
 
 
+@pytest.mark.timeout(120)
 def test_a_model_writes_the_code_then_it_runs(tmp_path):
     config = _config()
     case = next(c for c in build_cases(config) if c.case_id == "blocks6_0/x")

@@ -217,6 +217,9 @@ def test_the_job_exits_2_on_bad_input_before_starting_ray(tmp_path):
     summary = tmp_path / "runs" / "bad" / "summary.json"
     argv = [f"output_dir={tmp_path / 'runs'}", "run_name=bad", "data.dev_size=2"]
     assert run_job("train", TrainConfig, run_train, argv=[*argv, f"input={tmp_path / 'nothing-here'}"]) == 2
+    assert "input: " in summary.read_text() and "does not exist" in summary.read_text()  # the preflight
+    (tmp_path / "nothing-here").mkdir()
+    assert run_job("train", TrainConfig, run_train, argv=[*argv, f"input={tmp_path / 'nothing-here'}"]) == 2
     assert "no part-*.parquet shards" in summary.read_text()
     run = write_distill_run(tmp_path / "distill")
     assert run_job("train", TrainConfig, run_train, argv=[*argv, f"input={run}", "optim.deepspeed=zero9"]) == 2

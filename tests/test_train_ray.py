@@ -1,12 +1,16 @@
-"""The train job end to end: 2 Ray Train workers (gloo) with DeepSpeed ZeRO-2 on CPU, then the engine.
+"""The train job end to end: 2 Ray Train workers (gloo) on CPU, with DeepSpeed ZeRO-2, ZeRO-3 or plain
+DDP, then the engine.
 
-Each run trains the tiny model on a few distilled plans until the loss has fallen by more than
+The ZeRO-2 runs train the tiny model on a few distilled plans until the loss has fallen by more than
 half, and the exported checkpoint must load in the transformers engine and generate. The Qwen run
-is also the resume test: its job is killed after the first checkpoint and rerun.
+is also the resume test: its job is killed after the first checkpoint and rerun. The ZeRO-3 run is
+also the learning-rate sweep (the export is the rate with the lowest dev loss, tensor for tensor);
+the DDP run has no DeepSpeed at all and is ``python jobs/train.py`` on its own Ray with an empty model cache.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import signal
@@ -16,6 +20,8 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
+from safetensors.torch import load_file
 from test_train_data import COLOURS, write_distill_run
 
 from pipelines.train import run_train
@@ -24,6 +30,7 @@ from selfrevision.engines import ChatRequest, SamplingParams, build_engine, imag
 from selfrevision.runtime import REPO_ROOT, run_job
 from selfrevision.train.checkpoint import read_metadata
 from selfrevision.train.config import TrainConfig
+from tests.support.jobs import run_job_process
 from tests.support.wandb_records import records
 
 pytestmark = pytest.mark.slow
@@ -57,6 +64,11 @@ def summary_of(tmp_path: Path, run_name: str) -> dict:
 def assert_learned_and_generates(summary: dict) -> None:
     """The loss fell by more than half, and the exported checkpoint loads in the engine and generates."""
     assert summary["last_loss"] <= 0.5 * summary["first_loss"], summary
+    assert_loads_and_generates(summary)
+
+
+def assert_loads_and_generates(summary: dict) -> None:
+    """The exported checkpoint is a plain Hugging Face folder that loads in the engine and generates."""
     assert summary["best_dev_loss"] is not None and summary["tokens_per_s"] > 0 and summary["workers"] == 2
     best = summary["best_checkpoint"]
     metadata = read_metadata(best)
@@ -143,3 +155,55 @@ def test_qwen_killed_after_a_checkpoint_resumes_there_and_learns(ray_local, tmp_
     assert summary["first_step_this_run"] == resumed + 1  # the step count continues, not from zero
     assert summary["steps"] == 16
     assert_learned_and_generates(summary)
+
+
+def tensor_digests(folder: str | Path) -> list[str]:
+    """The digests of a checkpoint's weight tensors, sorted: equal across the export's renaming of keys."""
+    tensors = load_file(str(Path(folder) / "model.safetensors"))
+    return sorted(hashlib.sha1(t.contiguous().view(torch.uint8).numpy().tobytes()).hexdigest()
+                  for t in tensors.values())
+
+
+@pytest.mark.timeout(420)  # two Ray Train runs, one after the other
+def test_zero3_sweep_exports_the_rate_with_the_lowest_dev_loss(ray_local, tmp_path, tiny_qwen_path):
+    # The rate that learns (0.004) comes first and the one that barely moves the weights last: exporting
+    # the last trial run (the loop's leftover) instead of the best would fail.
+    args = job_args(tmp_path, tiny_qwen_path, "sweep", "optim.learning_rates=[0.004,1.0e-7]",
+                    "optim.deepspeed=zero3", "optim.max_steps=2", "optim.eval_steps=2")
+    assert run_job("train", TrainConfig, run_train, argv=args) == 0
+    summary = summary_of(tmp_path, "sweep")
+    trials = {t["learning_rate"]: t for t in summary["trials"]}
+    assert sorted(trials) == [1e-7, 0.004] and all(t["steps"] == 2 for t in trials.values())
+    dev_losses = {rate: t["best_dev_loss"] for rate, t in trials.items()}
+    assert len(set(dev_losses.values())) == 2, dev_losses  # the choice is not a tie
+    best = min(dev_losses, key=dev_losses.get)
+    assert (summary["best_learning_rate"], summary["best_dev_loss"]) == (best, dev_losses[best])
+    assert best == 0.004, dev_losses  # the rate that learns wins
+    exported = tensor_digests(summary["best_checkpoint"])
+    for rate, trial in trials.items():
+        assert (tensor_digests(Path(trial["ray_checkpoint"]) / "checkpoint") == exported) == (rate == best), rate
+
+    # Really ZeRO-3: every rank saved its own partition of the model and optimizer state.
+    [step] = (Path(trials[best]["ray_checkpoint"]) / "checkpoint").glob("global_step*")
+    for rank in (0, 1):
+        state = torch.load(step / f"zero_pp_rank_{rank}_mp_rank_00_model_states.pt", weights_only=False)
+        assert state["ds_config"]["zero_optimization"]["stage"] == 3 and state["dp_world_size"] == 2
+    assert_loads_and_generates(summary)
+
+
+@pytest.mark.timeout(300)
+def test_plain_ddp_from_the_command_line_builds_a_tiny_model_once_and_exports_one_that_generates(tmp_path):
+    """``python jobs/train.py`` with ``optim.deepspeed=null``, on its own local Ray and an empty model
+    cache: the driver builds ``tiny:qwen2_5_vl`` before the workers start (a rank-1 worker cannot: it
+    saves nothing once torch.distributed is up)."""
+    run = write_distill_run(tmp_path / "distill")
+    args = [f"input={run}", "models.0.path=tiny:qwen2_5_vl", f"output_dir={tmp_path / 'runs'}", "run_name=ddp",
+            *FAST, "optim.deepspeed=null", "optim.max_steps=4", "optim.eval_steps=2", "ray.num_cpus=2"]
+    done = run_job_process("train", *args, env={"SELFREVISION_CACHE": str(tmp_path / "empty-cache")}, timeout=280)
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = summary_of(tmp_path, "ddp")
+    assert summary["steps"] == 4 and summary["last_loss"] < summary["first_loss"], summary
+    [trial] = summary["trials"]
+    saved = Path(trial["ray_checkpoint"]) / "checkpoint"
+    assert (saved / "optimizer.pt").is_file() and not list(saved.glob("global_step*"))  # torch's state, no DeepSpeed
+    assert_loads_and_generates(summary)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import io
 import uuid
 
@@ -197,9 +198,9 @@ def test_score_choices_agrees_with_a_direct_computation(engine, scene_images):
     assert len(engine.tokenizer("Plan 2 is better", add_special_tokens=False)["input_ids"]) > 1
 
 
-def test_seeded_sampling_reproduces_and_groups_keep_request_order(engine, scene_images, monkeypatch):
+def test_seeded_sampling_depends_on_the_seed_only_not_on_the_batch(engine, scene_images, monkeypatch):
     """Requests differing only in seed share one generate call (the loop seeds every sampled call),
-    and the same batch with the same seeds reproduces its outputs."""
+    and each row draws from its own seed: alone or among other rows, it samples the same text."""
     image = image_part(scene_images[0])
     sampled = [chat(image, "Plan.", max_tokens=5, temperature=1.0, top_p=0.95, seed=s) for s in (7, 7, 8)]
     greedy = chat(image, "Plan.", max_tokens=5)
@@ -211,6 +212,29 @@ def test_seeded_sampling_reproduces_and_groups_keep_request_order(engine, scene_
     again = engine.generate([sampled[1], greedy, sampled[2]])
     assert [g.text for g in first] == [g.text for g in again]
     assert first[0].text != first[2].text != first[1].text
+    (alone,) = engine.generate([sampled[2]])
+    others = [chat(image_part(scene_images[1]), "Another, longer request to pad.", max_tokens=5,
+                   temperature=1.0, top_p=0.95, seed=s) for s in (1, 2)]
+    busy = engine.generate([others[0], sampled[2], others[1]])
+    assert alone.text == first[2].text == busy[1].text
+
+
+@pytest.mark.timeout(300)
+def test_awaited_calls_are_batched_when_the_model_is_free(engine, scene_images):
+    requests = mixed_requests(scene_images)
+    expected = [g.text for g in engine.generate(requests)]
+    before = len(engine.batcher.batches)
+
+    async def concurrently():
+        return await asyncio.gather(*(engine.generate_async(r) for r in requests))
+
+    got = asyncio.run(concurrently())
+    sizes = engine.batcher.batches[before:]
+    assert [g.text for g in got] == expected
+    assert sum(sizes) == len(requests) and max(sizes) == engine.batch_size == 3 and len(sizes) < len(requests)
+    scores = asyncio.run(engine.score_choices_async(requests[0], ["yes", "no"]))
+    (direct,) = engine.score_choices([requests[0]], ["yes", "no"])
+    assert scores.logprobs == pytest.approx(direct.logprobs, abs=1e-5)
 
 
 def test_empty_choices_are_rejected(engine):

@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         "optim.precision=" + ("fp32" if args.cpu else "bf16"),
     ])
     splits = load_splits(cfg)
-    ray.init(num_cpus=None if not args.cpu else max(2, args.workers), include_dashboard=False)
+    ray.init(address="local", num_cpus=None if not args.cpu else max(2, args.workers), include_dashboard=False)
     resources = {"CPU": 1} if args.cpu else {"CPU": 2, "GPU": 1}
     trainer = TorchTrainer(
         check_worker,

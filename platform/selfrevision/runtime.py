@@ -26,13 +26,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
+import yaml
 from pydantic import BaseModel
 
 from selfrevision.config.errors import ConfigError
+from selfrevision.config.help import render_help
 from selfrevision.config.loader import dump_config, load_config
 from selfrevision.config.schema import JobConfig
 from selfrevision.io.atomic import write_json_atomic
 from selfrevision.io.filesystems import is_remote, join_uri
+from selfrevision.preflight import check_local_resources, preflight, wait_for_resources
 
 C = TypeVar("C", bound=BaseModel)
 log = logging.getLogger("selfrevision")
@@ -96,9 +99,15 @@ def run_job(
     ``output_dir`` may be an object store.
     """
     setup_logging()
-    args = sys.argv[1:] if argv is None else argv
+    args = list(sys.argv[1:] if argv is None else argv)
+    if any(a in HELP_WORDS for a in args):
+        return _print_help(job, schema, args)
+    show_only = _take_print_config(args)
     try:
         cfg = load_config(schema, conf_dir() / f"{job}.yaml", args)
+        if show_only:
+            print(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False), end="")
+            return 0
     except ConfigError as exc:
         print(f"{job}: {exc}", file=sys.stderr)
         return 2
@@ -120,6 +129,10 @@ def run_job(
     ctx = RunContext(run_dir=run_dir, started=time.time(), location=location)
     summary: dict[str, Any] = {"job": job, "run_dir": location}
     try:
+        if isinstance(cfg, JobConfig):  # fail fast: before Ray starts or a model loads
+            preflight(cfg)
+            if ray_address(cfg.ray.address) == "local":
+                check_local_resources(cfg)
         summary.update(main(cfg, ctx) or {})
         summary["status"] = "ok"
         code = 0
@@ -135,20 +148,75 @@ def run_job(
         summary.update(status="failed", error=f"{type(exc).__name__}: {exc}")
         code = 1
     summary["wall_time_s"] = round(time.time() - ctx.started, 3)
-    write_json_atomic(join_uri(location, "summary.json"), summary)
+    try:
+        write_json_atomic(join_uri(location, "summary.json"), summary)
+    except OSError as exc:  # the store refused the last write: say so, the outputs are still there
+        print(f"{job}: could not write summary.json to {location}: {exc}", file=sys.stderr)
+        return code or 1
+    if summary["status"] != "config_error":  # nothing ran: nothing to report
+        write_run_report(job, location)
     print(f"{job}: {summary['status']}; outputs in {location if is_remote(location) else run_dir.resolve()}")
     return code
 
 
+def write_run_report(job: str, location: str) -> None:
+    """``report.html`` beside the summary; a report that fails is a warning, never the job's failure."""
+    try:
+        from selfrevision.report import write_report
+
+        write_report(location)
+    except Exception as exc:  # the run's outputs stand without their report
+        log.warning("%s: report.html not written (%s: %s); rebuild it with `python -m selfrevision.report %s`",
+                    job, type(exc).__name__, exc, location)
+
+
+HELP_WORDS = ("--help", "-h", "help")
+
+
+def _print_help(job: str, schema: type[BaseModel], args: list[str]) -> int:
+    """``--help [SECTION]``: the schema's keys with the job's defaults (see :mod:`selfrevision.config.help`)."""
+    at = next(i for i, a in enumerate(args) if a in HELP_WORDS)
+    section = args[at + 1] if at + 1 < len(args) and "=" not in args[at + 1] else None
+    try:
+        resolved = load_config(schema, conf_dir() / f"{job}.yaml", [])
+    except ConfigError:  # a job whose defaults need an input: show the schema's own defaults
+        resolved = None
+    try:
+        print(render_help(job, schema, resolved, section))
+    except ConfigError as exc:
+        print(f"{job}: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _take_print_config(args: list[str]) -> bool:
+    """Remove ``print_config=BOOL`` from ``args`` (it is an instruction to the runner, not a config key)."""
+    found = [a for a in args if a.split("=", 1)[0].lstrip("-") == "print_config"]
+    for arg in found:
+        args.remove(arg)
+    return bool(found) and str(yaml.safe_load(found[-1].split("=", 1)[1] or "true")).lower() in ("true", "1")
+
+
+def ray_address(configured: str | None) -> str:
+    """The cluster a job's driver joins: ``ray.address`` when set (``auto`` = the cluster ``ray start``
+    left running here, or an address), else ``RAY_ADDRESS`` (``ray job submit`` sets it), else
+    ``local``: a new in-process instance. Ray's own ``address=None`` would instead join whatever
+    cluster was last started on the machine, so a local run never passes it."""
+    return configured or os.environ.get("RAY_ADDRESS") or "local"
+
+
 def init_ray(cfg: JobConfig) -> None:
-    """Connect to the cluster the job was submitted to (``ray.address`` or RAY_ADDRESS), else start
-    local Ray in-process with ``ray.num_cpus``; Ray Data's own progress bars are off (jobs show one)."""
+    """Start or join Ray as :func:`ray_address` says (a new local instance gets ``ray.num_cpus`` and
+    ``ray.include_dashboard``); Ray Data's own progress bars are off (jobs show one)."""
     import ray
     from ray.data import DataContext
 
     if not ray.is_initialized():
-        if cfg.ray.address or os.environ.get("RAY_ADDRESS"):
-            ray.init(address=cfg.ray.address, log_to_driver=True)
+        address = ray_address(cfg.ray.address)
+        if address == "local":
+            ray.init(address="local", num_cpus=cfg.ray.num_cpus, include_dashboard=cfg.ray.include_dashboard,
+                     log_to_driver=True)
         else:
-            ray.init(num_cpus=cfg.ray.num_cpus, include_dashboard=cfg.ray.include_dashboard, log_to_driver=True)
+            ray.init(address=address, log_to_driver=True)
+            wait_for_resources(cfg, cfg.ray.resource_wait_s)  # a local instance was checked before it started
     DataContext.get_current().enable_progress_bars = False

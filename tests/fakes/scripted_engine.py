@@ -16,11 +16,14 @@ It records every call and answers from a script, so a test can pin exact call se
 (one item per call; running out is a test failure) or such a callable. ``scores`` does the same
 for ``score_choices`` with ``dict[str, float]`` log-probabilities (or a ``ChoiceScores``).
 Token counts are whitespace word counts. ``ScriptedEngine.error(msg)`` is a failed generation.
+:class:`DelayedScriptedEngine` answers its awaited calls after a scripted delay, for the async runner.
 """
 
 from __future__ import annotations
 
+import asyncio
 import string
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -103,19 +106,54 @@ class ScriptedEngine(Engine):
             return entry.pop(0)
         return entry(call) if callable(entry) else entry
 
+    def _generation(self, call: ScriptedCall) -> Generation:
+        reply = self._answer(self.replies, call)
+        return reply if isinstance(reply, Generation) else Generation(reply, len(call.prompt.split()),
+                                                                       len(reply.split()))
+
+    def _scores(self, call: ScriptedCall) -> ChoiceScores:
+        reply = self._answer(self.scores, call)
+        return reply if isinstance(reply, ChoiceScores) else ChoiceScores(dict(reply), len(call.prompt.split()))
+
     def generate(self, requests: Sequence[ChatRequest]) -> list[Generation]:
-        out = []
-        for call in self._record(requests, "generate"):
-            reply = self._answer(self.replies, call)
-            if not isinstance(reply, Generation):
-                reply = Generation(reply, len(call.prompt.split()), len(reply.split()))
-            out.append(reply)
-        return out
+        return [self._generation(call) for call in self._record(requests, "generate")]
 
     def score_choices(self, requests: Sequence[ChatRequest], choices: Sequence[str]) -> list[ChoiceScores]:
-        out = []
-        for call in self._record(requests, "score", choices):
-            reply = self._answer(self.scores, call)
-            out.append(reply if isinstance(reply, ChoiceScores) else ChoiceScores(dict(reply),
-                                                                                  len(call.prompt.split())))
-        return out
+        return [self._scores(call) for call in self._record(requests, "score", choices)]
+
+
+@dataclass
+class DelayedScriptedEngine(ScriptedEngine):
+    """A :class:`ScriptedEngine` for the async runner: each awaited call is recorded at once (a
+    batch of one), waits ``delay(call)`` seconds on the caller's event loop, then answers from the
+    script. ``max_in_flight`` is the most calls outstanding at once, ``max_examples_in_flight``
+    the most distinct images (one per example) among them; ``spans`` holds each call's
+    ``(call, start, end)`` in ``time.perf_counter()`` seconds."""
+
+    delay: Callable[[ScriptedCall], float] = lambda call: 0.0
+    spans: list[tuple[ScriptedCall, float, float]] = field(default_factory=list)
+    max_in_flight: int = 0
+    max_examples_in_flight: int = 0
+    _outstanding: list[ScriptedCall] = field(default_factory=list)
+
+    async def _wait(self, call: ScriptedCall) -> None:
+        start = time.perf_counter()
+        self._outstanding.append(call)
+        self.max_in_flight = max(self.max_in_flight, len(self._outstanding))
+        examples = {tuple(c.image_keys) for c in self._outstanding}
+        self.max_examples_in_flight = max(self.max_examples_in_flight, len(examples))
+        try:
+            await asyncio.sleep(self.delay(call))
+        finally:
+            self._outstanding.remove(call)
+            self.spans.append((call, start, time.perf_counter()))
+
+    async def generate_async(self, request: ChatRequest) -> Generation:
+        (call,) = self._record([request], "generate")
+        await self._wait(call)
+        return self._generation(call)
+
+    async def score_choices_async(self, request: ChatRequest, choices: Sequence[str]) -> ChoiceScores:
+        (call,) = self._record([request], "score", choices)
+        await self._wait(call)
+        return self._scores(call)

@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
-from selfrevision.engines.vllm_engine import CPU_SETTINGS
 from selfrevision.io import read_shards
 from tests.vllm.cpu_vllm import needs_vllm
 
@@ -20,11 +20,11 @@ REPO = Path(__file__).resolve().parents[2]
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_distill_job_runs_with_engine_vllm_on_ray(tmp_path, tiny_qwen_path):
-    vllm_args = [f"models.0.vllm.{key}={json.dumps(value)}" for key, value in CPU_SETTINGS.items()]
+    # One key brings every CPU setting (VLLM_DEVICE_DEFAULTS), as the README promises.
     args = [
         f"output_dir={tmp_path}", "run_name=vllm", "limit=3", "examples_per_batch=3", "wandb.mode=disabled",
         f"models.0.path={tiny_qwen_path}", "models.0.name=tiny-vllm", "models.0.engine=vllm",
-        "models.0.num_cpus=0.5", "models.0.local.dtype=float32", *vllm_args,
+        "models.0.num_cpus=0.5", "models.0.local.dtype=float32", "models.0.vllm.device=cpu",
         "loop.max_rounds=2", "loop.max_tokens=8", "loop.verify.max_tokens=4", "ray.num_cpus=2",
         "ray.task_num_cpus=0.1",
     ]
@@ -39,3 +39,5 @@ def test_distill_job_runs_with_engine_vllm_on_ray(tmp_path, tiny_qwen_path):
     summary = json.loads((run_dir / "tiny-vllm" / "summary.json").read_text())
     assert summary["engine"] == "vllm" and summary["done"] == 3 and summary["errors"] == 0
     assert json.loads((run_dir / "summary.json").read_text())["status"] == "ok"
+    vllm = yaml.safe_load((run_dir / "config.yaml").read_text())["models"][0]["vllm"]
+    assert vllm["device"] == "cpu" and vllm["max_model_len"] is None  # resolved per device, not pinned

@@ -16,7 +16,9 @@ from selfrevision.engines import ChatRequest, EngineError, SamplingParams, image
 from selfrevision.engines.vllm_engine import CPU_SETTINGS
 from tests.vllm.cpu_vllm import generate_in_fresh_process, needs_vllm, vllm_model_config
 
-pytestmark = needs_vllm
+# Each test runs vLLM (the first also starts the session's engine: ~15 s idle, minutes on a busy
+# shared CPU); the fresh-process ones start their own.
+pytestmark = [needs_vllm, pytest.mark.timeout(600)]
 
 SYSTEM = {"role": "system", "content": "You are a careful robot planner."}
 # Log-probabilities of the same fp32 logits through different kernels (vLLM's CPU attention and
@@ -62,9 +64,10 @@ def test_choice_scores_agree_with_transformers(vllm_engine, hf_engine, scene_ima
     for mine, theirs in zip(ours, reference, strict=True):
         assert mine.prompt_tokens == theirs.prompt_tokens
         assert set(mine.logprobs) == set(choices)
-        for choice in choices:
-            assert mine.logprobs[choice] == pytest.approx(theirs.logprobs[choice], abs=LOGPROB_TOLERANCE)
         assert mine.best == theirs.best
+    worst = max(abs(mine.logprobs[c] - theirs.logprobs[c]) for mine, theirs in zip(ours, reference) for c in choices)
+    print(f"\nlargest log-probability difference, vLLM vs transformers: {worst:.2e}")
+    assert worst <= LOGPROB_TOLERANCE
 
 
 def test_stops_at_the_checkpoints_eos_like_transformers(tmp_path, tiny_qwen_path, scene_images):

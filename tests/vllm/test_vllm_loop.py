@@ -1,10 +1,13 @@
-"""The Criticize-Revise-Verify loop on the vLLM engine: it runs, and greedily it matches transformers."""
+"""The Criticize-Revise-Verify loop on the vLLM engine: it runs, greedily it matches transformers, and on
+both engines the asynchronous runner matches the lock-step one and sampling ignores batch-mates."""
 
 from __future__ import annotations
 
 from dataclasses import asdict
 
-from selfrevision.distill import LoopConfig, LoopExample, run_examples
+import pytest
+
+from selfrevision.distill import LoopConfig, LoopExample, run_examples, run_examples_lockstep
 from tests.vllm.cpu_vllm import needs_vllm
 
 pytestmark = needs_vllm
@@ -46,3 +49,26 @@ def test_greedy_loop_trace_equals_transformers(vllm_engine, hf_engine, scene_ima
     for mine, theirs in zip(our_margins, their_margins):
         assert [m is None for m in mine] == [m is None for m in theirs]
         assert all(abs(a - b) < 2e-4 for a, b in zip(mine, theirs) if a is not None)
+
+
+def step_records(result):
+    return [{k: v for k, v in asdict(step).items() if k != "margin"} for step in result.trace]
+
+
+@pytest.mark.parametrize("engine_name", ["vllm_engine", "hf_engine"])
+def test_async_runner_equals_lockstep_and_samples_ignore_batch_mates(engine_name, request, scene_images):
+    engine = request.getfixturevalue(engine_name)
+    greedy = LoopConfig(strategy="crv", max_rounds=1, max_tokens=12, temperature=0.0, verify={"max_tokens": 4})
+    overlapped = {r.example_id: r for r in run_examples(engine, examples(scene_images), greedy)}
+    stepped = {r.example_id: r for r in run_examples_lockstep(engine, examples(scene_images), greedy)}
+    assert sorted(overlapped) == sorted(stepped) == ["ex0", "ex1", "ex2"]
+    for example_id, result in overlapped.items():
+        assert (result.final_plan, result.p0, result.error) == (stepped[example_id].final_plan,
+                                                                stepped[example_id].p0, None)
+        assert step_records(result) == step_records(stepped[example_id])
+    # Sampled calls: the first example alone, then beside two busy ones, draws the same tokens.
+    sampled = LoopConfig(strategy="crv", max_rounds=1, max_tokens=12, temperature=0.9, verify={"max_tokens": 4})
+    (alone,) = run_examples(engine, examples(scene_images)[:1], sampled)
+    busy = {r.example_id: r for r in run_examples(engine, examples(scene_images), sampled)}
+    assert any(step.seed is not None for step in alone.trace)
+    assert step_records(alone) == step_records(busy["ex0"])

@@ -1,10 +1,11 @@
-"""Benchmark of the distill loop: the platform's batched state machine against the reference style.
+"""Benchmark of the distill loop: the platform's asynchronous runner against the reference style.
 
 Both contenders run the same strategy (Criticize-Revise-Verify) on the same examples through the
 same engine object, alternately, ``reps`` times:
 
-- ``platform``: :func:`~selfrevision.distill.run_examples`, every step of all active examples in
-  one engine call, each example's image preprocessed (and vision-encoded) once;
+- ``platform``: :func:`~selfrevision.distill.run_examples`, all examples in flight at once, each
+  moving on as soon as its own replies arrive (the engine batches the calls waiting together),
+  each example's image preprocessed (and vision-encoded) once;
 - ``reference``: :func:`~selfrevision.distill.run_examples_one_by_one`, the published code's
   execution: one example at a time, one sequence per engine call, the image re-processed (and
   re-encoded by the vision tower) for every call.
@@ -106,15 +107,23 @@ class StructuredReplies(Engine):
         self.engine = engine
         self.name = f"structured-{engine.name}"
 
+    @staticmethod
+    def _wrap(generation: Generation) -> Generation:
+        if generation.finish_reason != "error":
+            generation.text = f"<plan>1. step {generation.prompt_tokens}{generation.text}</plan>"
+        return generation
+
     def generate(self, requests: Sequence[ChatRequest]) -> list[Generation]:
-        out = self.engine.generate(requests)
-        for generation in out:
-            if generation.finish_reason != "error":
-                generation.text = f"<plan>1. step {generation.prompt_tokens}{generation.text}</plan>"
-        return out
+        return [self._wrap(g) for g in self.engine.generate(requests)]
+
+    async def generate_async(self, request: ChatRequest) -> Generation:
+        return self._wrap(await self.engine.generate_async(request))
 
     def score_choices(self, requests: Sequence[ChatRequest], choices: Sequence[str]) -> list[ChoiceScores]:
         return self.engine.score_choices(requests, choices)
+
+    async def score_choices_async(self, request: ChatRequest, choices: Sequence[str]) -> ChoiceScores:
+        return await self.engine.score_choices_async(request, choices)
 
 
 @contextlib.contextmanager

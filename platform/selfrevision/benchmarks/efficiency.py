@@ -18,10 +18,12 @@ needs a Ray runtime context, so a local Ray instance is started if none is runni
 
 from __future__ import annotations
 
+import asyncio
 import io
 import os
 import statistics
 import tempfile
+import threading
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -40,27 +42,59 @@ MAX_REQUEST_CHARS = 2000
 
 
 class TimedEngine(Engine):
-    """Delegates to an engine and adds up the wall time of its calls."""
+    """Delegates to an engine and measures the time it is busy: the union of its calls' intervals.
+
+    The asynchronous runner has many calls in flight at once, so summing each call's duration would
+    count overlapping time several times; the busy time is the time at least one call was running.
+    """
 
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
         self.name = engine.name
         self.seconds = 0.0
         self.calls = 0
+        self._in_flight = 0
+        self._busy_since = 0.0
+        self._lock = threading.Lock()
+
+    def _enter(self) -> None:
+        with self._lock:
+            if self._in_flight == 0:
+                self._busy_since = time.perf_counter()
+            self._in_flight += 1
+
+    def _exit(self) -> None:
+        with self._lock:
+            self._in_flight -= 1
+            self.calls += 1
+            if self._in_flight == 0:
+                self.seconds += time.perf_counter() - self._busy_since
 
     def _timed(self, fn, *args):
-        start = time.perf_counter()
+        self._enter()
         try:
             return fn(*args)
         finally:
-            self.seconds += time.perf_counter() - start
-            self.calls += 1
+            self._exit()
+
+    async def _timed_async(self, fn, *args):
+        self._enter()
+        try:
+            return await fn(*args)
+        finally:
+            self._exit()
 
     def generate(self, requests: Sequence[ChatRequest]) -> list[Generation]:
         return self._timed(self.engine.generate, requests)
 
     def score_choices(self, requests: Sequence[ChatRequest], choices: Sequence[str]) -> list[ChoiceScores]:
         return self._timed(self.engine.score_choices, requests, choices)
+
+    async def generate_async(self, request: ChatRequest) -> Generation:
+        return await self._timed_async(self.engine.generate_async, request)
+
+    async def score_choices_async(self, request: ChatRequest, choices: Sequence[str]) -> ChoiceScores:
+        return await self._timed_async(self.engine.score_choices_async, request, choices)
 
 
 def pipeline_batch(items: Sequence[LoopExample]) -> pd.DataFrame:
@@ -89,15 +123,15 @@ def measure(model: ModelConfig, cfg: LoopConfig, items: Sequence[LoopExample], r
 
     started_ray = not ray.is_initialized()
     if started_ray:
-        ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        ray.init(address="local", num_cpus=1, include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
         with tempfile.TemporaryDirectory() as shards, build_engine(model) as engine:
             loop_timer = TimedEngine(engine)
             loop_engine = workload.StructuredReplies(loop_timer)
-            worker = DistillWorker(model.model_dump(), cfg.model_dump(), shards)
-            worker_engine = worker.engine
+            worker_engine = build_engine(model)
             worker_timer = TimedEngine(worker_engine)
-            worker.engine = workload.StructuredReplies(worker_timer)
+            worker = DistillWorker(model.model_dump(), cfg.model_dump(), shards,
+                                   engine_factory=lambda _: workload.StructuredReplies(worker_timer))
             batch = pipeline_batch(items)
             runs: dict[str, list[dict[str, float]]] = {"loop": [], "worker": []}
 
@@ -114,7 +148,7 @@ def measure(model: ModelConfig, cfg: LoopConfig, items: Sequence[LoopExample], r
                 before = (worker_timer.seconds, worker_timer.calls)
                 workload.processed_images(worker_engine, clear=True)
                 start = time.perf_counter()
-                errors = worker(batch)["error"].dropna().tolist()
+                errors = asyncio.run(worker(batch))["error"].dropna().tolist()
                 runs["worker"].append(_share(worker_timer, time.perf_counter() - start, before))
                 if errors:
                     raise RuntimeError(f"efficiency benchmark: the worker failed: {errors[:3]}")

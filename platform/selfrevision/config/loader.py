@@ -90,9 +90,15 @@ def _valid_keys(schema: type[BaseModel], loc: tuple) -> list[str]:
     return sorted(model.model_fields)
 
 
+# The ``model_dump`` context under which a schema dumps its declared defaults: a field whose
+# default a validator resolves from other keys (``loop.revisions_per_round``: 3 for crv_reference,
+# else 2) dumps as null there, so the merged defaults never pin the value for another choice.
+DECLARED_DEFAULTS = "declared_defaults"
+
+
 def _defaults(schema: type[BaseModel]) -> dict:
     try:
-        return schema().model_dump(mode="json", exclude_none=True)
+        return schema().model_dump(mode="json", exclude_none=True, context={DECLARED_DEFAULTS: True})
     except ValidationError:  # a schema with required fields has no complete default
         return {}
 
@@ -122,7 +128,8 @@ def load_config(schema: type[T], defaults: str | Path | None, args: list[str] | 
         return schema.model_validate(data)
     except ValidationError as exc:
         lines = [_describe(e, schema) for e in exc.errors()]
-        raise ConfigError("invalid configuration:\n  - " + "\n  - ".join(lines)) from None
+        # One line, as the job contract promises: the reason itself, or every reason after a count.
+        raise ConfigError(lines[0] if len(lines) == 1 else f"{len(lines)} invalid keys: " + "; ".join(lines)) from None
 
 
 def dump_config(cfg: BaseModel, path: str | Path) -> None:

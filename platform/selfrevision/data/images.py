@@ -25,7 +25,12 @@ DEFAULT_MAX_DECODE_PIXELS = 64_000_000
 class ImageError(ValueError):
     def __init__(self, reason: str, detail: str = ""):
         super().__init__(f"{reason}: {detail}" if detail else reason)
-        self.reason = reason
+        self.reason, self.detail = reason, detail
+
+    @property
+    def error_reason(self) -> str:
+        """The error-row text: ``image_<reason>: <detail>`` (the reason once, then what happened)."""
+        return f"image_{self.reason}: {self.detail}" if self.detail else f"image_{self.reason}"
 
 
 def read_image_bytes(source: str | Path) -> bytes:

@@ -1,19 +1,26 @@
 """The self-distillation loop: SelfReVision's Criticize-Revise-Verify, its ablations and baselines.
 
 ``run_examples(engine, examples, LoopConfig(...))`` runs any strategy over any
-:class:`~selfrevision.engines.Engine`, batching the calls of many examples together, and yields
-one :class:`LoopResult` (final plan, counts, full trace) per example. The strategies' exact
-semantics are documented in :mod:`selfrevision.distill.strategies`.
+:class:`~selfrevision.engines.Engine`, each example moving on as soon as its own replies arrive
+(many examples in flight at once), and yields one :class:`LoopResult` (final plan, counts, full
+trace) per example. The strategies' exact semantics are documented in :mod:`selfrevision.distill.strategies`.
 """
 
 from selfrevision.distill.config import LoopConfig, LoopPrompts, VerifyConfig
-from selfrevision.distill.runner import run_examples, run_examples_one_by_one
+from selfrevision.distill.runner import (
+    ExampleScheduler,
+    run_examples,
+    run_examples_async,
+    run_examples_lockstep,
+    run_examples_one_by_one,
+)
 from selfrevision.distill.session import LoopSession, Plan
 from selfrevision.distill.strategies import STRATEGIES
 from selfrevision.distill.trace import LoopExample, LoopResult, LoopTotals, TraceStep
 
 __all__ = [
     "STRATEGIES",
+    "ExampleScheduler",
     "LoopConfig",
     "LoopExample",
     "LoopPrompts",
@@ -24,5 +31,7 @@ __all__ = [
     "TraceStep",
     "VerifyConfig",
     "run_examples",
+    "run_examples_async",
+    "run_examples_lockstep",
     "run_examples_one_by_one",
 ]

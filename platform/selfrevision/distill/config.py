@@ -10,10 +10,11 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, SerializationInfo, field_serializer, model_validator
 
+from selfrevision.config.loader import DECLARED_DEFAULTS
 from selfrevision.config.schema import StrictModel
-from selfrevision.prompts import PromptTemplate, get_prompt
+from selfrevision.prompts import PromptTemplate, get_prompt, system_prompt_text
 
 Strategy = Literal["crv", "crv_reference", "cr", "rv", "r", "p0", "p0_fewshot", "best_of_n"]
 
@@ -21,6 +22,9 @@ Strategy = Literal["crv", "crv_reference", "cr", "rv", "r", "p0", "p0_fewshot", 
 # code's main script (which ``crv_reference`` reproduces) ran 3.
 DEFAULT_REVISIONS_PER_ROUND = {"crv_reference": 3}
 PAPER_REVISIONS_PER_ROUND = 2
+# Tries of an unparseable p0 after the first when the config leaves it open: the published code
+# (which ``parsing: reference`` reads like) makes up to 5 tries, the tolerant reader 1.
+DEFAULT_P0_RETRIES = {"reference": 4, "tolerant": 0}
 
 
 class VerifyConfig(StrictModel):
@@ -85,8 +89,22 @@ class LoopConfig(StrictModel):
     n_samples: int = Field(5, ge=2)
     verify: VerifyConfig = Field(default_factory=VerifyConfig)
     prompts: LoopPrompts = Field(default_factory=LoopPrompts)
-    # ``null`` keeps the model's own default system prompt (Qwen2.5-VL's chat template adds one).
+    # A ``system@<version>`` template sent as the system turn of every call (system@authors-v1:
+    # the published code's robot-planner prompt). ``null`` keeps the model's own default:
+    # Qwen2.5-VL's chat template then adds "You are a helpful assistant.", Gemma 3's none (a
+    # system turn given to Gemma 3 is folded into its first user turn by its chat template).
     system_prompt: str | None = None
+    # How replies are read. tolerant: plans also from numbered lists, pipes or an unclosed tag,
+    # "yes" anywhere as the verdict's first yes/no word. reference: exactly as the published code
+    # (selfrevision.prompts.parsing.parse_*_reference): JSON or the greedy <plan> span only,
+    # yes only as the first token.
+    parsing: Literal["tolerant", "reference"] = "tolerant"
+    # Extra tries of a p0 (and of a new_p0) that does not parse, before its raw text is used.
+    # ``null``: 4 with parsing=reference (the published 5 tries), else 0. Each try repeats the
+    # same call: a greedy p0 is retried greedily, as published, so on an engine that decodes
+    # deterministically a retry returns the same text (it changes the outcome only where
+    # batching makes greedy decoding vary, as on GPUs).
+    p0_retries: int | None = Field(None, ge=0)
     # Seeds of sampled calls derive from (seed, example id, call index): reruns are reproducible.
     seed: int = 0
     # Examples in flight at once: bounds memory and sets how many calls one engine batch holds.
@@ -97,6 +115,12 @@ class LoopConfig(StrictModel):
         if self.revisions_per_round is None:
             default = DEFAULT_REVISIONS_PER_ROUND.get(self.strategy, PAPER_REVISIONS_PER_ROUND)
             object.__setattr__(self, "revisions_per_round", default)
+        if self.p0_retries is None:
+            object.__setattr__(self, "p0_retries", DEFAULT_P0_RETRIES[self.parsing])
+        try:
+            system_prompt_text(self.system_prompt)
+        except ValueError as exc:
+            raise ValueError(f"system_prompt: {exc}") from None
         if self.strategy != "crv_reference":
             for key, default in (("early_stop", False), ("new_p0", False), ("min_rounds", 1)):
                 if getattr(self, key) != default:
@@ -105,6 +129,12 @@ class LoopConfig(StrictModel):
         if self.min_rounds > self.max_rounds:
             raise ValueError(f"min_rounds ({self.min_rounds}) exceeds max_rounds ({self.max_rounds})")
         return self
+
+    @field_serializer("revisions_per_round", "p0_retries")
+    def _declared(self, value: int, info: SerializationInfo) -> int | None:
+        """Resolved per strategy / parsing mode: the job's defaults must not pin them (see
+        :data:`selfrevision.config.loader.DECLARED_DEFAULTS`)."""
+        return None if (info.context or {}).get(DECLARED_DEFAULTS) else value
 
     def round_temperature(self, round_: int) -> float:
         return max(0.0, self.temperature + (round_ - 1) * self.temperature_increment)

@@ -1,25 +1,34 @@
-"""Run a strategy over many examples as one batched state machine.
+"""Run a strategy over many examples, each moving on as soon as its own replies arrive.
 
-Up to ``max_active`` examples are in flight. Each step collects the pending calls of ALL active
-examples, sends every generate call to ``engine.generate`` in one list (the engine groups them by
-sampling parameters and batches as it likes) and every score call to ``engine.score_choices``
-(one list per choice set), then resumes each example's strategy with its replies. Finished
-examples leave and new ones are admitted from the input iterator, so the runner streams: memory
-is bounded by ``max_active``, not by the input size, and results come out in the order examples
-finish (each carries its ``example_id``).
+Every example's strategy generator is driven by its own asyncio task: it yields the calls of
+its next step, the task awaits them together (``asyncio.gather`` over the engine's
+``generate_async`` / ``score_choices_async``) and sends the replies straight back, so no
+example ever waits on another one's reply. Batching is the engine's business: transformers and
+vLLM gather the calls that are waiting at the same moment, openai keeps ``max_concurrency``
+requests in flight. :class:`ExampleScheduler` bounds the examples in flight with one semaphore
+shared by all its callers (several Ray Data batches of one replica feed the same scheduler);
+:func:`run_examples_async` admits examples from its input continuously (an example that finishes
+frees its slot at once, nothing is read ahead of a free slot) and yields results in the order
+they finish; :func:`run_examples` is the same as a plain iterator.
 
 An engine error on one call ends only that example (its result carries the error); an engine
-that raises fails the whole call, as it means the engine itself is broken.
+that raises fails the whole run, as it means the engine itself is broken.
 
-Engine time is measured per engine call and shared evenly among the requests in it, so the
-examples' engine times add up to the run's engine time; an example's wall time runs from its
-admission to its last reply and therefore includes waiting on the other examples of its batches.
+Times per example: ``wall_time_s`` runs from its admission to its last reply, ``engine_time_s``
+is the time its own calls were awaited (the calls of one step overlap, so a step counts once).
+Both include queueing inside the engine behind other examples' calls, and the examples'
+engine times add up to more than the run's wall time whenever examples overlap.
+
+:func:`run_examples_lockstep` is the previous execution style, kept as the benchmarks' reference
+only: each step sends the pending calls of all active examples in one batched engine call and
+waits for every reply before any example moves on.
 """
 
 from __future__ import annotations
 
+import asyncio
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import AsyncIterable, AsyncIterator, Iterable, Iterator, Sequence
 
 from selfrevision.distill.config import LoopConfig
 from selfrevision.distill.session import Call, EngineCallFailed, LoopSession, Reply
@@ -31,7 +40,7 @@ from selfrevision.engines.base import Engine, EngineError
 class _Active:
     """One example in flight: its session, its strategy generator and the calls it waits on."""
 
-    def __init__(self, example: LoopExample, cfg: LoopConfig, fresh_image_keys: bool) -> None:
+    def __init__(self, example: LoopExample, cfg: LoopConfig, fresh_image_keys: bool = False) -> None:
         self.session = LoopSession(example, cfg, fresh_image_keys=fresh_image_keys)
         self.started = time.perf_counter()
         self.generator = STRATEGIES[cfg.strategy](self.session)
@@ -71,6 +80,129 @@ class _Active:
         )
 
 
+# --- the asynchronous runner -----------------------------------------------------------------
+
+
+class ExampleScheduler:
+    """Runs examples on one engine with at most ``max_active`` in flight across all callers.
+
+    ``await scheduler.run(example)`` waits for a slot (first come, first served), then drives the
+    example's strategy to its end. Any number of coroutines of one event loop may call it at
+    once, e.g. the concurrent ``__call__``s of an async Ray actor, each holding one batch.
+    """
+
+    def __init__(self, engine: Engine, cfg: LoopConfig, max_active: int | None = None) -> None:
+        self.engine = engine
+        self.cfg = cfg
+        self.max_active = max_active or cfg.max_active
+        self.active = 0  # examples holding a slot now
+        self._slots = asyncio.Semaphore(self.max_active)
+
+    async def run(self, example: LoopExample) -> LoopResult:
+        async with self._slots:
+            self.active += 1
+            try:
+                item = _Active(example, self.cfg)
+                while item.result is None:
+                    start = time.perf_counter()
+                    replies = await asyncio.gather(*(self._reply(call) for call in item.pending))
+                    item.resume(list(replies), time.perf_counter() - start)
+                return item.result
+            finally:
+                self.active -= 1
+
+    async def _reply(self, call: Call) -> Reply:
+        if call.kind == "score":
+            return await self.engine.score_choices_async(call.request, call.choices)
+        return await self.engine.generate_async(call.request)
+
+
+async def _from_sync(examples: Iterable[LoopExample]) -> AsyncIterator[LoopExample]:
+    for example in examples:
+        yield example
+
+
+async def run_examples_async(
+    engine: Engine,
+    examples: Iterable[LoopExample] | AsyncIterable[LoopExample],
+    cfg: LoopConfig,
+    *,
+    max_active: int | None = None,
+) -> AsyncIterator[LoopResult]:
+    """Run ``cfg.strategy`` on every example, yielding each result as soon as it is done.
+
+    ``max_active`` overrides ``cfg.max_active``. The next example is read only when a slot is
+    free, so memory is bounded by ``max_active``, not by the input. Examples finishing at the
+    same moment come out in the order they were admitted. Closing the iterator early cancels
+    the examples still in flight.
+    """
+    scheduler = ExampleScheduler(engine, cfg, max_active)
+    source = aiter(examples) if isinstance(examples, AsyncIterable) else aiter(_from_sync(examples))
+    order: dict[asyncio.Task, int] = {}
+    running: set[asyncio.Task] = set()
+    exhausted = False
+    try:
+        while True:
+            while not exhausted and len(running) < scheduler.max_active:
+                try:
+                    example = await anext(source)
+                except StopAsyncIteration:
+                    exhausted = True
+                    break
+                task = asyncio.create_task(scheduler.run(example))
+                order[task] = len(order)
+                running.add(task)
+            if not running:
+                return
+            done, running = await asyncio.wait(running, return_when=asyncio.FIRST_COMPLETED)
+            for task in sorted(done, key=order.pop):
+                yield task.result()
+    finally:
+        for task in running:
+            task.cancel()
+        await asyncio.gather(*running, return_exceptions=True)
+
+
+def run_examples(
+    engine: Engine,
+    examples: Iterable[LoopExample],
+    cfg: LoopConfig,
+    *,
+    max_active: int | None = None,
+) -> Iterator[LoopResult]:
+    """:func:`run_examples_async` as a plain iterator, on an event loop of its own.
+
+    For code without a running event loop (scripts, Ray Data's sync actors, threads). Inside a
+    running loop it refuses with a :class:`RuntimeError` instead of blocking that loop: use
+    ``async for result in run_examples_async(...)`` or :class:`ExampleScheduler` there. Between
+    two results the examples in flight wait for the caller, while the engine keeps working on
+    the calls it already has.
+    """
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        return _stream(run_examples_async(engine, examples, cfg, max_active=max_active))
+    raise RuntimeError("run_examples was called inside a running event loop, which it would block; "
+                       "use `async for result in run_examples_async(...)` there")
+
+
+def _stream(results: AsyncIterator[LoopResult]) -> Iterator[LoopResult]:
+    loop = asyncio.new_event_loop()
+    try:
+        while True:
+            try:
+                yield loop.run_until_complete(anext(results))
+            except StopAsyncIteration:
+                return
+    finally:
+        loop.run_until_complete(results.aclose())
+        loop.run_until_complete(loop.shutdown_default_executor())
+        loop.close()
+
+
+# --- the lock-step reference style -----------------------------------------------------------
+
+
 def _execute(engine: Engine, calls: Sequence[Call], split: bool) -> tuple[list[Reply], list[float]]:
     """Every call's reply and its share of engine time; ``split`` sends one request per engine call."""
     replies: list[Reply | None] = [None] * len(calls)
@@ -95,7 +227,7 @@ def _execute(engine: Engine, calls: Sequence[Call], split: bool) -> tuple[list[R
     return replies, seconds
 
 
-def run_examples(
+def run_examples_lockstep(
     engine: Engine,
     examples: Iterable[LoopExample],
     cfg: LoopConfig,
@@ -104,12 +236,13 @@ def run_examples(
     split_calls: bool = False,
     fresh_image_keys: bool = False,
 ) -> Iterator[LoopResult]:
-    """Run ``cfg.strategy`` on every example, yielding each result as soon as it is done.
+    """The lock-step reference style, for benchmarks: each step batches the pending calls of all
+    active examples into one engine call and waits for all of them.
 
-    ``max_active`` overrides ``cfg.max_active``. ``split_calls`` sends each request in its own
-    engine call and ``fresh_image_keys`` gives every call a new image key (so every call
-    re-processes its image); with ``max_active=1`` they reproduce the published execution, see
-    :func:`run_examples_one_by_one`.
+    Engine time is measured per engine call and shared evenly among its requests. ``split_calls``
+    sends each request in its own engine call and ``fresh_image_keys`` gives every call a new
+    image key (so every call re-processes its image); with ``max_active=1`` they reproduce the
+    published execution, see :func:`run_examples_one_by_one`.
     """
     limit = max_active or cfg.max_active
     source = iter(examples)
@@ -146,4 +279,4 @@ def run_examples_one_by_one(
 ) -> Iterator[LoopResult]:
     """The published code's execution, for benchmarks: one example at a time, one sequence per
     engine call, the image re-processed for every call."""
-    return run_examples(engine, examples, cfg, max_active=1, split_calls=True, fresh_image_keys=True)
+    return run_examples_lockstep(engine, examples, cfg, max_active=1, split_calls=True, fresh_image_keys=True)

@@ -30,7 +30,7 @@ from selfrevision.engines.base import (
     image_part,
     user_message,
 )
-from selfrevision.prompts import parse_critique, parse_plan, parse_verify
+from selfrevision.prompts import PARSERS, system_prompt_text
 
 VERIFY_CHOICES = ("yes", "no")
 
@@ -87,6 +87,8 @@ class LoopSession:
         self.example = example
         self.cfg = cfg
         self.templates = cfg.prompts.templates()
+        self.system_text = system_prompt_text(cfg.system_prompt)
+        self.parse_plan, self.parse_critique, self.parse_verify = PARSERS[cfg.parsing]
         self.trace: list[TraceStep] = []
         self.p0: Plan | None = None
         self.accepted = False
@@ -100,8 +102,8 @@ class LoopSession:
 
     def _messages(self, text: str, index: int) -> list[dict[str, Any]]:
         messages = []
-        if self.cfg.system_prompt:
-            messages.append({"role": "system", "content": self.cfg.system_prompt})
+        if self.system_text:
+            messages.append({"role": "system", "content": self.system_text})
         if self.example.image is None:
             messages.append(user_message(text))
         else:
@@ -147,7 +149,8 @@ class LoopSession:
             seed=sampling.seed,
         )
         self.trace.append(step)
-        text = prompt.render(user_input=self.example.request, **values)
+        # ``items`` only reaches templates that name it (the block study's list of blocks).
+        text = prompt.render(user_input=self.example.request, items=self.example.items or "", **values)
         request = ChatRequest(messages=self._messages(text, index), sampling=sampling)
         return Call(step.kind, request, step, choices)
 
@@ -173,7 +176,7 @@ class LoopSession:
     # --- stages ----------------------------------------------------------------------------
 
     def _read_plan(self, step: TraceStep, text: str) -> Plan:
-        parsed = parse_plan(text)
+        parsed = self.parse_plan(text)
         step.parse_method, step.parse_ok = parsed.method, parsed.ok
         return Plan(parsed.value, parsed.ok, step.index)
 
@@ -186,10 +189,16 @@ class LoopSession:
 
     def initial_plan(self, *, stage: str = "initial_plan", template: str = "initial_plan",
                      temperature: float = 0.0, round_: int = 0) -> Exchange:
-        """A first plan (zero-shot, few-shot, or a fresh sample); unparseable text is used raw."""
-        call = self._call(stage, template, {}, temperature=temperature, round_=round_)
-        (reply,) = yield from self.exchange([call])
-        plan = self._read_first_plan(call.step, reply.text)
+        """A first plan (zero-shot, few-shot, or a fresh sample); a reply that does not parse is
+        asked again up to ``loop.p0_retries`` times (the same call, as published), then its raw
+        text is used."""
+        for attempt in range(1, self.cfg.p0_retries + 2):
+            call = self._call(stage, template, {}, temperature=temperature, round_=round_,
+                              attempt=attempt if self.cfg.p0_retries else None)
+            (reply,) = yield from self.exchange([call])
+            plan = self._read_first_plan(call.step, reply.text)
+            if plan.parsed:
+                break
         if self.p0 is None:
             self.p0 = plan
         return plan
@@ -224,9 +233,10 @@ class LoopSession:
             values = {"current_plan": plan.text}
             call = self._call("critique", "critique", values, inputs=[plan.step], **where)
             (reply,) = yield from self.exchange([call])
-            parsed = parse_critique(reply.text)
+            parsed = self.parse_critique(reply.text)
             call.step.parse_method, call.step.parse_ok = parsed.method, parsed.ok
-            if not parsed.ok:
+            # Untagged text is the critique (both readers); only an empty one fails the attempt.
+            if not parsed.value.strip():
                 call.step.flag = "empty_critique"
                 return None
             values = {"current_plan": plan.text, "criticism": parsed.value}
@@ -264,14 +274,13 @@ class LoopSession:
             calls[1].step.flag = "swap_inconsistent"
         return verdicts[0] and consistent
 
-    @staticmethod
-    def _read_verdict(step: TraceStep, reply: Reply) -> bool:
+    def _read_verdict(self, step: TraceStep, reply: Reply) -> bool:
         if isinstance(reply, ChoiceScores):
             step.margin = reply.margin(*VERIFY_CHOICES)
             step.parse_method, step.parse_ok = "logprob", True
             step.verdict = step.margin > 0
             return step.verdict
-        parsed = parse_verify(reply.text)
+        parsed = self.parse_verify(reply.text)
         step.parse_method, step.parse_ok = parsed.method, parsed.ok
         step.verdict = bool(parsed.value)
         if not parsed.ok:

@@ -16,6 +16,14 @@ from typing import Any, Literal
 
 from PIL import Image
 
+# The stages that write the base plan a method's extra calls are counted against.
+BASE_STAGES = ("initial_plan", "fewshot_plan")
+
+
+def count_extra_calls(stages) -> int:
+    """Calls beyond the base plan, from the stages of a trace (see :attr:`LoopResult.extra_calls`)."""
+    return sum(stage not in BASE_STAGES for stage in stages)
+
 
 @dataclass
 class LoopExample:
@@ -24,6 +32,9 @@ class LoopExample:
     example_id: str
     image: Image.Image | None
     request: str
+    # The objects a block-study prompt lists ("red block, blue block, and green block"); only
+    # templates with an ``{items}`` field use it.
+    items: str | None = None
 
 
 @dataclass
@@ -76,6 +87,13 @@ class LoopResult:
     @property
     def n_calls(self) -> int:
         return len(self.trace)
+
+    @property
+    def extra_calls(self) -> int:
+        """The paper's +#Inf: every call beyond the base plan (the zero- or few-shot p0 and its
+        retries; the published code did not count p0 tries either). best-of-N has no base plan:
+        its N samples and the selection are all extra (5 + 1 = 6)."""
+        return count_extra_calls(s.stage for s in self.trace)
 
     @property
     def prompt_tokens(self) -> int:

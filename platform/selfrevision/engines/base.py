@@ -4,14 +4,28 @@ A request's ``messages`` follow the OpenAI chat format: ``{"role": ..., "content
 where content parts are ``{"type": "text", "text": ...}`` or an image part. Image parts carry
 a PIL image and a ``key`` naming it (a content hash by default): local engines preprocess an
 image once per key and reuse the result for every later call about the same example.
+
+Every engine has two ways in. The batched ``generate(requests)`` / ``score_choices(requests,
+choices)`` suit simple callers. The awaitable per-request ``generate_async(request)`` /
+``score_choices_async(request, choices)`` are what the loop runner uses, so that each example
+moves on as soon as its own replies arrive: an engine that batches (transformers, vLLM) or keeps
+many requests in flight (openai) gathers concurrent awaits itself. The default runs the batched
+call for the one request in a worker thread, so a simple engine needs nothing more.
+
+Engines whose async side holds loop-bound state (HTTP connections, a batching queue, vLLM's
+output handler) run it on their own :class:`EngineLoop`: callers on any event loop, or on
+none, reach the same state, and a job may call the sync runner once per batch.
 """
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
 import hashlib
 import math
+import threading
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Coroutine, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -24,16 +38,17 @@ class EngineError(RuntimeError):
 
 @dataclass(frozen=True)
 class SamplingParams:
-    """Sampling settings of one call; ``temperature == 0`` means greedy decoding."""
+    """Sampling settings of one call; ``temperature == 0`` means greedy decoding, ``None`` the
+    server's default (sent as no temperature at all; the openai engine only)."""
 
-    temperature: float = 0.0
+    temperature: float | None = 0.0
     top_p: float = 1.0
     max_tokens: int = 500
     seed: int | None = None
 
     @property
     def greedy(self) -> bool:
-        return self.temperature <= 0.0
+        return self.temperature is not None and self.temperature <= 0.0
 
 
 @dataclass
@@ -110,10 +125,65 @@ def images_in(messages: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     return found
 
 
+class EngineLoop:
+    """An event loop in a daemon thread that owns an engine's async state.
+
+    :meth:`run` awaits a coroutine on this loop from any other loop, :meth:`run_sync` from
+    plain threads; both propagate its result or exception.
+    """
+
+    def __init__(self, name: str) -> None:
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, name=f"{name}-loop", daemon=True)
+        self._thread.start()
+
+    def submit(self, coro: Coroutine) -> concurrent.futures.Future:
+        return asyncio.run_coroutine_threadsafe(coro, self.loop)
+
+    async def run(self, coro: Coroutine):
+        try:
+            running = asyncio.get_running_loop()
+        except RuntimeError:
+            running = None
+        if running is self.loop:
+            return await coro
+        future = self.submit(coro)
+        try:
+            return await asyncio.wrap_future(future)
+        except asyncio.CancelledError:
+            future.cancel()  # the caller gave up (its example was cancelled): stop the engine's work too
+            raise
+
+    def run_sync(self, coro: Coroutine):
+        return self.submit(coro).result()
+
+    def close(self) -> None:
+        if self.loop.is_closed():
+            return
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self._thread.join()
+        self.loop.close()
+
+
 class Engine(ABC):
     """Batched chat generation plus choice scoring; implementations decide how to batch."""
 
     name: str = "engine"
+
+    async def generate_async(self, request: ChatRequest) -> Generation:
+        """The :class:`Generation` of one request, awaited on its own; never raises for a bad request.
+
+        Default: :meth:`generate` on that one request, in a worker thread; concurrent awaits
+        then call :meth:`generate` from several threads at once, so an engine that is not
+        thread-safe, or that batches, overrides this.
+        """
+        (generation,) = await asyncio.to_thread(self.generate, [request])
+        return generation
+
+    async def score_choices_async(self, request: ChatRequest, choices: Sequence[str]) -> ChoiceScores:
+        """:meth:`score_choices` for one request, awaited on its own (default: in a worker thread)."""
+        (scores,) = await asyncio.to_thread(self.score_choices, [request], choices)
+        return scores
 
     @abstractmethod
     def generate(self, requests: Sequence[ChatRequest]) -> list[Generation]:

@@ -1,14 +1,21 @@
 """An engine for any OpenAI-compatible chat-completions server (GPT-4o, a vLLM server, HAMSTER).
 
+Requests go through the ``openai`` SDK's ``AsyncOpenAI`` client on the engine's own event loop
+(:class:`~selfrevision.engines.base.EngineLoop`): ``generate_async`` from the loop runner and the
+batched ``generate`` both end in the same per-request coroutine, and at most ``max_concurrency``
+requests are in flight across all callers (one lane per attempt).
+
 Remote calls fail in ways local ones do not: rate limits, overloaded servers, dropped
 connections. The engine therefore retries 429s, 5xx replies, connection errors and timeouts
-with exponential backoff and jitter (honouring ``Retry-After``), keeps at most
-``max_concurrency`` requests in flight, and turns a request that still fails into an error
-:class:`~selfrevision.engines.base.Generation` so that one bad example never sinks a batch.
+with exponential backoff and jitter (honouring ``Retry-After``), and turns a request that still
+fails into an error :class:`~selfrevision.engines.base.Generation` so that one bad example never
+sinks a batch. The retries are this module's, not the SDK's (its client runs with
+``max_retries=0``): the SDK's backoff is fixed at 0.5-8 s, ours follows the config's
+``backoff_initial_s`` / ``backoff_max_s`` and counts every retry in :attr:`OpenAIEngine.usage`.
 
 The API key is read from the environment variable *named* in the config. It only ever lives in
-the HTTP client's headers (whose repr hides it) and in a :class:`_Secret` used to scrub it from
-every message this module logs or returns, because servers sometimes echo a bad key back.
+the SDK client and in a :class:`_Secret` used to scrub it from every message this module logs or
+returns, because servers sometimes echo a bad key back.
 
 Token usage, calls and retries add up on :attr:`OpenAIEngine.usage` so a job can report the
 cost of each stage (``dataclasses.asdict(engine.usage)``).
@@ -16,6 +23,7 @@ cost of each stage (``dataclasses.asdict(engine.usage)``).
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import email.utils
 import io
@@ -24,15 +32,14 @@ import math
 import os
 import random
 import threading
-import time
 from collections import OrderedDict
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
 import httpx
+import openai
 from PIL import Image
 
 from selfrevision.config.schema import ModelConfig
@@ -41,8 +48,10 @@ from selfrevision.engines.base import (
     ChoiceScores,
     Engine,
     EngineError,
+    EngineLoop,
     Generation,
     image_key,
+    images_in,
 )
 
 logger = logging.getLogger(__name__)
@@ -79,8 +88,9 @@ class _Secret:
     def __repr__(self) -> str:
         return "_Secret('***')" if self else "_Secret(None)"
 
-    def bearer(self) -> dict[str, str]:
-        return {"Authorization": f"Bearer {self._value}"} if self._value else {}
+    @property
+    def value(self) -> str | None:
+        return self._value
 
     def redact(self, text: str) -> str:
         return text.replace(self._value, "***") if self._value else text
@@ -106,7 +116,7 @@ class _Retryable(Exception):
         self.retry_after = retry_after
 
 
-def retry_after_seconds(headers: httpx.Headers) -> float | None:
+def retry_after_seconds(headers) -> float | None:
     """The wait a 429/503 reply asks for: ``retry-after-ms``, or ``Retry-After`` in seconds or as a date."""
     if "retry-after-ms" in headers:
         try:
@@ -175,6 +185,14 @@ def first_token_logprob(top_logprobs: Sequence[dict[str, Any]], choice: str) -> 
     return max(matches) if matches else None
 
 
+def _content_text(content: Any) -> str:
+    """A reply message's text: a string, or a list of content parts (HAMSTER's server answers with
+    ``[{"type": "text", "text": ...}]``), whose text parts are joined."""
+    if isinstance(content, list):
+        return "".join(p.get("text") or "" for p in content if isinstance(p, dict) and p.get("type", "text") == "text")
+    return content or ""
+
+
 def score_from_top_logprobs(
     top_logprobs: Sequence[dict[str, Any]], choices: Sequence[str]
 ) -> dict[str, float]:
@@ -209,13 +227,19 @@ class OpenAIEngine(Engine):
                 f"model {self.name!r}: environment variable {settings.api_key_env} is not set; "
                 f"{self.base_url} needs an API key (only a localhost server may run without one)"
             )
-        self._client = httpx.Client(
+        # The SDK sends, parses and classifies; retries stay here (max_retries=0) because its
+        # backoff is fixed, while ours follows the config's backoff knobs and counts every retry.
+        # A keyless local server: the SDK insists on a key, so it gets a placeholder and every
+        # request omits the header that would carry it.
+        self._extra = {} if self._secret else {"extra_headers": {"Authorization": openai.Omit()}}
+        self._client = openai.AsyncOpenAI(
+            api_key=self._secret.value or "no-key",
             base_url=self.base_url,
-            headers=self._secret.bearer(),
-            timeout=httpx.Timeout(settings.timeout_s),
-            limits=httpx.Limits(max_connections=settings.max_concurrency),
+            timeout=settings.timeout_s,
+            max_retries=0,
         )
-        self._pool = ThreadPoolExecutor(settings.max_concurrency, thread_name_prefix=f"openai-{self.name}")
+        self._loop = EngineLoop(f"openai-{self.name}")
+        self._lanes = asyncio.Semaphore(settings.max_concurrency)
         self._images: OrderedDict[tuple[str, str], _EncodedImage] = OrderedDict()
         self._lock = threading.Lock()
         self._jitter = random.Random()
@@ -226,53 +250,65 @@ class OpenAIEngine(Engine):
 
     # -- public API -----------------------------------------------------------------------------
 
-    def generate(self, requests: Sequence[ChatRequest]) -> list[Generation]:
-        return list(self._pool.map(self._generate_one, requests))
+    async def generate_async(self, request: ChatRequest) -> Generation:
+        return await self._loop.run(self._generate_one(request))
 
-    def score_choices(self, requests: Sequence[ChatRequest], choices: Sequence[str]) -> list[ChoiceScores]:
+    async def score_choices_async(self, request: ChatRequest, choices: Sequence[str]) -> ChoiceScores:
         """Score each choice by its first token's logprob in the reply's top 20 alternatives.
 
-        Raises :class:`EngineError` if a request cannot be scored: unlike a failed generation,
+        Raises :class:`EngineError` if the request cannot be scored: unlike a failed generation,
         a missing score has no honest stand-in value.
         """
-        return list(self._pool.map(lambda request: self._score_one(request, choices), requests))
+        return await self._loop.run(self._score_one(request, choices))
+
+    def generate(self, requests: Sequence[ChatRequest]) -> list[Generation]:
+        return self._loop.run_sync(self._all(self._generate_one(r) for r in requests))
+
+    def score_choices(self, requests: Sequence[ChatRequest], choices: Sequence[str]) -> list[ChoiceScores]:
+        """:meth:`score_choices_async` for every request, concurrently."""
+        return self._loop.run_sync(self._all(self._score_one(r, choices) for r in requests))
 
     def close(self) -> None:
-        self._pool.shutdown(wait=True)
-        self._client.close()
+        if not self._loop.loop.is_closed():
+            self._loop.run_sync(self._client.close())
+            self._loop.close()
+
+    @staticmethod
+    async def _all(coros) -> list:
+        return list(await asyncio.gather(*coros))
 
     # -- one request ----------------------------------------------------------------------------
 
-    def _generate_one(self, request: ChatRequest) -> Generation:
+    async def _generate_one(self, request: ChatRequest) -> Generation:
         try:
-            payload = self._payload(request, max_tokens=request.sampling.max_tokens)
+            payload = await self._payload(request, max_tokens=request.sampling.max_tokens)
         except (KeyError, ValueError, OSError) as exc:  # an image part that cannot be encoded
             return self._failed(f"could not build the request: {self._secret.redact(repr(exc))}")
         try:
-            reply = self._complete(payload)
+            reply = await self._complete(payload)
         except _RequestFailed as exc:
             return self._failed(str(exc))
         try:
-            choice = reply["choices"][0]
-            text = choice["message"].get("content") or ""
-            finish = "length" if choice.get("finish_reason") == "length" else "stop"
-        except (KeyError, IndexError, TypeError, AttributeError):
+            choice = reply.choices[0]
+            text = _content_text(choice.message.content)
+            finish = "length" if choice.finish_reason == "length" else "stop"
+        except (IndexError, TypeError, AttributeError):
             return self._failed("malformed chat completion: no choices[0].message")
         prompt_tokens, completion_tokens = self._count(reply)
         return Generation(text, prompt_tokens, completion_tokens, finish_reason=finish)
 
-    def _score_one(self, request: ChatRequest, choices: Sequence[str]) -> ChoiceScores:
-        payload = self._payload(request, max_tokens=1)
+    async def _score_one(self, request: ChatRequest, choices: Sequence[str]) -> ChoiceScores:
+        payload = await self._payload(request, max_tokens=1)
         payload.update(temperature=0.0, logprobs=True, top_logprobs=TOP_LOGPROBS)
         try:
-            reply = self._complete(payload)
+            reply = await self._complete(payload)
         except _RequestFailed as exc:
             with self._lock:
                 self.usage.errors += 1
             raise EngineError(f"model {self.name!r}: scoring failed: {exc}") from None
         try:
-            top = reply["choices"][0]["logprobs"]["content"][0]["top_logprobs"]
-        except (KeyError, IndexError, TypeError):
+            top = [{"token": t.token, "logprob": t.logprob} for t in reply.choices[0].logprobs.content[0].top_logprobs]
+        except (IndexError, TypeError, AttributeError):
             top = []
         prompt_tokens, _ = self._count(reply)
         return ChoiceScores(score_from_top_logprobs(top, choices), prompt_tokens=prompt_tokens)
@@ -283,9 +319,10 @@ class OpenAIEngine(Engine):
         logger.warning("model %s: request failed: %s", self.name, message)
         return Generation("", 0, 0, finish_reason="error", error=message)
 
-    def _count(self, reply: dict[str, Any]) -> tuple[int, int]:
-        usage = reply.get("usage") or {}
-        prompt, completion = int(usage.get("prompt_tokens") or 0), int(usage.get("completion_tokens") or 0)
+    def _count(self, reply) -> tuple[int, int]:
+        usage = getattr(reply, "usage", None)
+        prompt = int(getattr(usage, "prompt_tokens", 0) or 0)
+        completion = int(getattr(usage, "completion_tokens", 0) or 0)
         with self._lock:
             self.usage.prompt_tokens += prompt
             self.usage.completion_tokens += completion
@@ -293,15 +330,21 @@ class OpenAIEngine(Engine):
 
     # -- payload --------------------------------------------------------------------------------
 
-    def _payload(self, request: ChatRequest, max_tokens: int) -> dict[str, Any]:
+    async def _payload(self, request: ChatRequest, max_tokens: int) -> dict[str, Any]:
         sampling = request.sampling
+        if images_in(request.messages):  # encoding is CPU work: keep it off the event loop
+            messages = await asyncio.to_thread(lambda: [self._message(m) for m in request.messages])
+        else:
+            messages = list(request.messages)
         payload: dict[str, Any] = {
             "model": self.model,
-            "messages": [self._message(m) for m in request.messages],
+            "messages": messages,
             "temperature": sampling.temperature,
             "top_p": sampling.top_p,
             "max_tokens": max_tokens,
         }
+        if sampling.temperature is None:  # the server's default, as the published judge called it
+            del payload["temperature"]
         if sampling.seed is not None:
             payload["seed"] = sampling.seed
         return payload
@@ -334,14 +377,18 @@ class OpenAIEngine(Engine):
 
     # -- HTTP with retries ----------------------------------------------------------------------
 
-    def _complete(self, payload: dict[str, Any]) -> dict[str, Any]:
-        """POST one chat completion, retrying transient failures; raises :class:`_RequestFailed`."""
+    async def _complete(self, payload: dict[str, Any]):
+        """One chat completion, retrying transient failures; raises :class:`_RequestFailed`.
+
+        A request holds one of the ``max_concurrency`` lanes per attempt, not while it backs off.
+        """
         with self._lock:
             self.usage.calls += 1
         attempt = 0
         while True:
             try:
-                return self._attempt(payload)
+                async with self._lanes:
+                    return await self._attempt(payload)
             except _Retryable as exc:
                 if attempt == self.settings.max_retries:
                     raise _RequestFailed(f"gave up after {attempt + 1} attempts: {exc}") from None
@@ -357,30 +404,27 @@ class OpenAIEngine(Engine):
                     self.settings.max_retries,
                     delay,
                 )
-                time.sleep(delay)
+                await asyncio.sleep(delay)
 
-    def _attempt(self, payload: dict[str, Any]) -> dict[str, Any]:
+    async def _attempt(self, payload: dict[str, Any]):
         redact = self._secret.redact
         try:
-            response = self._client.post("/chat/completions", json=payload)
-        except httpx.TimeoutException as exc:
+            return await self._client.chat.completions.create(**payload, **self._extra)
+        except openai.APITimeoutError as exc:
             raise _Retryable(f"timed out after {self.settings.timeout_s}s ({type(exc).__name__})") from None
-        except httpx.TransportError as exc:
-            raise _Retryable(f"connection error: {redact(str(exc)) or type(exc).__name__}") from None
-        status = response.status_code
-        if status == 429 or status >= 500:
-            raise _Retryable(
-                f"HTTP {status}: {redact(_error_text(response))}", retry_after_seconds(response.headers)
-            )
-        if status >= 400:
-            raise _RequestFailed(f"HTTP {status}: {redact(_error_text(response))}")
-        try:
-            reply = response.json()
-        except ValueError:
-            reply = None
-        if not isinstance(reply, dict):
-            raise _RequestFailed(f"HTTP {status}: the reply is not a JSON object")
-        return reply
+        except openai.APIConnectionError as exc:
+            cause = exc.__cause__
+            raise _Retryable(f"connection error: {redact(str(cause or '')) or type(cause or exc).__name__}") from None
+        except openai.APIStatusError as exc:
+            response = exc.response
+            status = response.status_code
+            if status == 429 or status >= 500:
+                raise _Retryable(
+                    f"HTTP {status}: {redact(_error_text(response))}", retry_after_seconds(response.headers)
+                ) from None
+            raise _RequestFailed(f"HTTP {status}: {redact(_error_text(response))}") from None
+        except openai.APIError as exc:  # a reply the SDK cannot read (not JSON, wrong shape)
+            raise _RequestFailed(f"unreadable reply: {redact(str(exc))}") from None
 
     def _backoff(self, attempt: int, retry_after: float | None) -> float:
         """The server's ``Retry-After`` if given, else exponential backoff with "equal jitter".
@@ -395,7 +439,7 @@ class OpenAIEngine(Engine):
         return delay / 2 + self._jitter.uniform(0, delay / 2)
 
 
-def _error_text(response: httpx.Response, limit: int = 500) -> str:
+def _error_text(response, limit: int = 500) -> str:
     """The server's error message (OpenAI's ``{"error": {"message": ...}}`` or the raw body)."""
     try:
         body = response.json()

@@ -16,22 +16,36 @@ temperature and nucleus (``top_p``) sampling with no top-k and no repetition pen
 checkpoint's own sampling defaults are deliberately not inherited, so that the same request
 means the same thing on every engine. Requests are grouped by their sampling settings *without*
 the seed, so calls that differ only in seed (every sampled call of the loop has its own) still
-share one ``model.generate``; the chunk's seed is derived from its members' seeds, and the rows of
-one call share one random stream. A seeded request therefore reproduces its output when sent
-again with the same batch-mates, order and ``batch_size``, but not when its batch changes.
+share one ``model.generate``. Each row then draws its tokens from its own ``torch.Generator``
+seeded with its request's seed (:class:`RowSampler`), so a seeded request's output depends on
+its prompt and seed only, never on which calls happened to share its batch (up to the float
+rounding of batched kernels).
+
+The awaited path (``generate_async`` / ``score_choices_async``) goes through a
+:class:`~selfrevision.engines.batching.DynamicBatcher`: whenever the model is free it runs every
+waiting call of one sampling group (up to ``batch_size``) as one batch. One lock serialises model
+runs, so the sync and awaited paths may be used at the same time.
 """
 
 from __future__ import annotations
 
-import hashlib
 import inspect
 import logging
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
-from transformers import AutoModelForImageTextToText, AutoProcessor, GenerationConfig
+from transformers import (
+    AutoModelForImageTextToText,
+    AutoProcessor,
+    GenerationConfig,
+    LogitsProcessor,
+    LogitsProcessorList,
+    TemperatureLogitsWarper,
+    TopPLogitsWarper,
+)
 from transformers.modeling_outputs import BaseModelOutputWithPooling
 
 from selfrevision.config.schema import ModelConfig
@@ -40,11 +54,13 @@ from selfrevision.engines.base import (
     ChoiceScores,
     Engine,
     EngineError,
+    EngineLoop,
     Generation,
     SamplingParams,
     error_generation,
     images_in,
 )
+from selfrevision.engines.batching import DynamicBatcher
 from selfrevision.engines.chat import chat_prompt_ids, choice_token_ids, stop_token_ids
 from selfrevision.engines.image_cache import ImageCache, ProcessedImage
 from selfrevision.models.tiny import resolve_model_path
@@ -55,6 +71,33 @@ _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torc
 # The image tensor only the vision tower reads; grid sizes and crop counts stay in the model's
 # inputs when features are passed instead (Qwen's 3D positions are computed from the grids).
 PIXELS = "pixel_values"
+
+
+class RowSampler(LogitsProcessor):
+    """Temperature + top-p sampling with one random stream per row, run inside greedy search.
+
+    Each step filters the scores exactly as ``generate``'s own sampling does (temperature, then
+    nucleus), draws every row's token with that row's generator and returns a score of 0 for the
+    drawn token and -inf elsewhere, so greedy search picks it.
+    """
+
+    def __init__(self, sampling: SamplingParams, seeds: Sequence[int | None], device: torch.device) -> None:
+        self.warpers = [TemperatureLogitsWarper(sampling.temperature), TopPLogitsWarper(sampling.top_p)]
+        self.generators = []
+        for seed in seeds:
+            generator = torch.Generator(device=device)
+            # A request without a seed still gets a random stream of its own.
+            generator.manual_seed(seed if seed is not None else int(torch.randint(2**62, ())))
+            self.generators.append(generator)
+
+    def __call__(self, input_ids: torch.LongTensor, scores: torch.FloatTensor) -> torch.FloatTensor:
+        for warper in self.warpers:
+            scores = warper(input_ids, scores)
+        probs = torch.softmax(scores.float(), dim=-1)
+        tokens = torch.cat([torch.multinomial(row, 1, generator=g) for row, g in zip(probs, self.generators,
+                                                                                      strict=True)])
+        chosen = torch.full_like(scores, -float("inf"))
+        return chosen.scatter_(1, tokens[:, None], 0.0)
 
 
 @dataclass
@@ -110,6 +153,15 @@ class TransformersEngine(Engine):
         self._encoder_inputs = [name for name in inspect.signature(encoder).parameters
                                 if name != "kwargs"] if encoder else []
         self._features_per_image: bool | None = None  # the encoder's output layout, known after its first run
+        self._model_lock = threading.Lock()
+        self._loop = EngineLoop("transformers")
+        self.batcher = DynamicBatcher(self._loop, self.batch_size, self.generate, self.score_choices)
+
+    async def generate_async(self, request: ChatRequest) -> Generation:
+        return await self.batcher.generate(request)
+
+    async def score_choices_async(self, request: ChatRequest, choices: Sequence[str]) -> ChoiceScores:
+        return await self.batcher.score(request, choices)
 
     # ------------------------------------------------------------------ encoding
 
@@ -174,6 +226,10 @@ class TransformersEngine(Engine):
     # ------------------------------------------------------------------ generation
 
     def generate(self, requests: Sequence[ChatRequest]) -> list[Generation]:
+        with self._model_lock:
+            return self._generate(requests)
+
+    def _generate(self, requests: Sequence[ChatRequest]) -> list[Generation]:
         results: list[Generation | None] = [None] * len(requests)
         groups: dict[SamplingParams, list[tuple[int, EncodedPrompt, int | None]]] = {}
         for index, request in enumerate(requests):
@@ -187,15 +243,13 @@ class TransformersEngine(Engine):
             members.sort(key=lambda m: len(m[1].input_ids), reverse=True)
             for start in range(0, len(members), self.batch_size):
                 chunk = members[start:start + self.batch_size]
-                seeds = [seed for _, _, seed in chunk if seed is not None]
-                chunk_sampling = replace(sampling, seed=_combine_seeds(seeds) if seeds else None)
-                for (index, _, _), generation in zip(chunk, self._generate_chunk(chunk, chunk_sampling)):
+                for (index, _, _), generation in zip(chunk, self._generate_chunk(chunk, sampling)):
                     results[index] = generation
         return results  # type: ignore[return-value]
 
     def _generate_chunk(self, chunk, sampling: SamplingParams) -> list[Generation]:
         try:
-            return self._run_generate([e for _, e, _ in chunk], sampling)
+            return self._run_generate([e for _, e, _ in chunk], sampling, [seed for _, _, seed in chunk])
         except Exception as err:
             if len(chunk) == 1:
                 return [error_generation(err)]
@@ -203,25 +257,28 @@ class TransformersEngine(Engine):
             return [self._generate_chunk([member], sampling)[0] for member in chunk]
 
     @torch.inference_mode()
-    def _run_generate(self, encoded: Sequence[EncodedPrompt], sampling: SamplingParams) -> list[Generation]:
+    def _run_generate(self, encoded: Sequence[EncodedPrompt], sampling: SamplingParams,
+                      seeds: Sequence[int | None]) -> list[Generation]:
         inputs = self.batch_inputs([e.input_ids for e in encoded], [i for e in encoded for i in e.images])
         stop_ids = self._stop_ids()
         # generate() fills unset knobs from the checkpoint's generation config, then from global
-        # defaults (top_k=50): pin the ones checkpoints set (top-k only acts when sampling).
+        # defaults (top_k=50): pin the ones checkpoints set. Sampling itself is RowSampler's, inside
+        # greedy search, so the config never samples.
         config = GenerationConfig(
             max_new_tokens=sampling.max_tokens,
-            do_sample=not sampling.greedy,
-            temperature=1.0 if sampling.greedy else sampling.temperature,
-            top_p=1.0 if sampling.greedy else sampling.top_p,
-            top_k=None if sampling.greedy else 0,
+            do_sample=False,
+            temperature=1.0,
+            top_p=1.0,
+            top_k=None,
             repetition_penalty=1.0,
             eos_token_id=sorted(stop_ids),
             pad_token_id=self._pad_id,
             bos_token_id=self.model.generation_config.bos_token_id,
         )
-        if sampling.seed is not None and not sampling.greedy:
-            torch.manual_seed(sampling.seed)
-        sequences = self.model.generate(**inputs, generation_config=config)
+        processors = LogitsProcessorList()
+        if not sampling.greedy:
+            processors.append(RowSampler(sampling, seeds, self.model.device))
+        sequences = self.model.generate(**inputs, generation_config=config, logits_processor=processors)
         new_tokens = sequences[:, inputs["input_ids"].shape[1]:].tolist()
         generations = []
         for row, prompt in zip(new_tokens, encoded):
@@ -243,6 +300,10 @@ class TransformersEngine(Engine):
     # ------------------------------------------------------------------ scoring
 
     def score_choices(self, requests: Sequence[ChatRequest], choices: Sequence[str]) -> list[ChoiceScores]:
+        with self._model_lock:
+            return self._score_choices(requests, choices)
+
+    def _score_choices(self, requests: Sequence[ChatRequest], choices: Sequence[str]) -> list[ChoiceScores]:
         """Sum of token log-probabilities of each choice as the start of the assistant's reply.
 
         A choice is tokenised on its own (as the model would emit it after the generation
@@ -289,13 +350,9 @@ class TransformersEngine(Engine):
         return list(torch.log_softmax(logits.float(), dim=-1).cpu())
 
     def close(self) -> None:
+        self._loop.close()
         self.model = None
         self.images = None
         if torch.cuda.is_available():
             torch.cuda.empty_cache()
 
-
-def _combine_seeds(seeds: Sequence[int]) -> int:
-    """One seed for a chunk, fixed by its members' seeds in order."""
-    digest = hashlib.blake2b(",".join(map(str, seeds)).encode(), digest_size=8).digest()
-    return int.from_bytes(digest, "little") % (2**63)

@@ -93,6 +93,7 @@ class Asker:
         retry_sampling: SamplingParams | None = None,
         parse_retries: int = 0,
         batch_size: int = 64,
+        image_last: bool = False,
     ):
         self._engine_factory = engine_factory
         self._engine: Engine | None = None
@@ -102,6 +103,8 @@ class Asker:
         self.retry_sampling = retry_sampling or sampling
         self.parse_retries = parse_retries
         self.batch_size = batch_size
+        # The image after the prompt text (the published judge's order) instead of before it.
+        self.image_last = image_last
         self.calls = 0
 
     @property
@@ -161,10 +164,9 @@ class Asker:
                 break
         return list(answers.values())
 
-    @staticmethod
-    def _messages(query: Query, images: dict[str, Image.Image]) -> list[dict[str, Any]]:
+    def _messages(self, query: Query, images: dict[str, Image.Image]) -> list[dict[str, Any]]:
         parts: list[Any] = [image_part(images[query.image_id], key=query.image_id)] if query.image_id else []
-        messages = [user_message(*parts, query.text)]
+        messages = [user_message(query.text, *parts) if self.image_last else user_message(*parts, query.text)]
         if query.system_prompt:
             messages.insert(0, {"role": "system", "content": query.system_prompt})
         return messages

@@ -11,7 +11,7 @@ for a column of the dataset's own distill shards (``qwen-3b:final_plan@crv``, ``
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Literal, get_args
 
 from pydantic import Field, model_validator
 
@@ -24,7 +24,8 @@ from selfrevision.config.schema import (
     StrictModel,
     VLLMSettings,
 )
-from selfrevision.distill.config import LoopConfig, Strategy
+from selfrevision.distill.config import LoopConfig, LoopPrompts, Strategy
+from selfrevision.prompts import get_prompt, system_prompt_text
 from selfrevision.sim.config import EmbodiedConfig
 
 
@@ -39,12 +40,22 @@ class JudgeConfig(StrictModel):
     base_url: str = "https://api.openai.com/v1"
     # The *name* of the environment variable holding the API key (never the key itself).
     api_key_env: str = "OPENAI_API_KEY"
+    # judge_pairwise (project-v1, the default) or judge_pairwise@authors-v1 (the published judge).
     prompt: str = "judge_pairwise"
     rubric_prompt: str = "judge_rubric"
+    # The image in the judge's user turn: first (like every other call of the project) or last,
+    # after the text (as the published judge sent it).
+    image_position: Literal["first", "last"] = "first"
+    # tolerant: replies read leniently (selfrevision.evaluate.judge). reference: as the published
+    # judge (llm_judge_eval.py): the reply must be one JSON object, a criterion counts for a plan
+    # only if it is exactly "A" or "B", anything else is a tie, and plans are cleaned first as it
+    # cleaned them (the text after </think>, the part after the last <plan>, "|" steps on lines).
+    parsing: Literal["tolerant", "reference"] = "tolerant"
     # both: every pair judged in both orders, a criterion is won only if both orders agree.
     # single: one order per pair, drawn from ``seed`` (the published behaviour, made reproducible).
     orders: Literal["both", "single"] = "both"
-    temperature: float = Field(0.0, ge=0)
+    # null: no temperature is sent, the API's default applies (the published judge; openai only).
+    temperature: float | None = Field(0.0, ge=0)
     max_tokens: int = Field(500, ge=16)
     # Re-asks for a reply that does not parse; retries sample at ``retry_temperature`` (a greedy
     # judge would repeat itself) and what still fails is counted as unparsed.
@@ -59,6 +70,13 @@ class JudgeConfig(StrictModel):
     num_gpus: float = Field(0.0, ge=0)
     local: EngineSettings = Field(default_factory=EngineSettings)
     vllm: VLLMSettings = Field(default_factory=VLLMSettings)
+
+    @model_validator(mode="after")
+    def _check(self) -> JudgeConfig:
+        if self.temperature is None and self.engine != "openai":
+            raise ValueError("temperature: null (the API's default) needs engine 'openai'; "
+                             f"a {self.engine} judge needs a number")
+        return self
 
     @property
     def judge_id(self) -> str:
@@ -102,10 +120,19 @@ class GenerateSource(StrictModel):
     kind: Literal["generate"] = "generate"
     model: ModelConfig
     prompt: str = "initial_plan"
+    # A system@<version> template (system@authors-v1: the published robot-planner turn) or null.
     system_prompt: str | None = None
     temperature: float = Field(0.0, ge=0)
     max_tokens: int = Field(500, ge=16)
     label: str | None = None
+
+    @model_validator(mode="after")
+    def _check(self) -> GenerateSource:
+        try:
+            system_prompt_text(self.system_prompt)
+        except ValueError as exc:
+            raise ValueError(f"system_prompt: {exc}") from None
+        return self
 
 
 class CheckpointSource(StrictModel):
@@ -195,8 +222,74 @@ class EmbodiedSuiteConfig(EmbodiedConfig):
     human_labels: str | None = None  # a filled-in labels.csv of an earlier run
 
 
+class HamsterLoopPrompts(LoopPrompts):
+    """The stages the authors' HAMSTER script (main_hamster.py) words its own way use its
+    action-restricted prompts (``selfrevision.prompts.templates``); the others the paper's."""
+
+    initial_plan: str = "initial_plan@authors-hamster-v1"
+    critique: str = "critique@authors-hamster-v1"
+    revise: str = "revise@authors-hamster-v1"
+    verify: str = "verify@authors-hamster-v1"
+
+
+class TracesLoopConfig(LoopConfig):
+    prompts: HamsterLoopPrompts = Field(default_factory=HamsterLoopPrompts)
+
+
+def _hamster_path_model() -> ModelConfig:
+    return ModelConfig(name="hamster", path="HAMSTER_dev", engine="openai",
+                       openai=OpenAISettings(base_url="http://127.0.0.1:8000"))
+
+
+class TracesSuiteConfig(StrictModel):
+    """``suite=traces``: the real-scene path-trace study (``selfrevision.evaluate.traces``).
+
+    The scenes are the top-level ``input`` (a ``hamster_eval.csv``-style CSV, ``image_root=``,
+    ``limit=``). Each method is a distill loop strategy run by ``planner`` (``p0``, ``crv``, ...)
+    or a plan source (a name under ``sources``: generated, checkpoint or distill plans).
+    """
+
+    planner: ModelConfig = Field(default_factory=ModelConfig)
+    methods: list[str] = Field(default_factory=lambda: ["p0", "crv"], min_length=1)
+    # Shared by every strategy method; knobs only crv_reference reads apply to it alone.
+    loop: TracesLoopConfig = Field(default_factory=TracesLoopConfig)
+    # The path model: a HAMSTER server (OpenAI-compatible; its example client's prompt and
+    # 128-token default) or any VLM that answers in HAMSTER's <ans>[(x, y), ...]</ans> format.
+    path_model: ModelConfig = Field(default_factory=_hamster_path_model)
+    path_prompt: str = "hamster_path"
+    path_max_tokens: int = Field(128, ge=16)
+    path_temperature: float = Field(0.0, ge=0)
+    # Re-asks for a reply with no path in it (sampling at 0.7: a greedy model repeats itself).
+    path_parse_retries: int = Field(0, ge=0)
+    # Longest side of the drawn step images (the path is drawn in normalized coordinates).
+    image_max_side: int = Field(1024, ge=64)
+    # An optional VLM rater of the drawn paths (any engine), compared with the human ratings.
+    rater: ModelConfig | None = None
+    rater_prompt: str = "trace_rating"
+    rater_max_tokens: int = Field(16, ge=1)
+    # A filled-in ratings.csv of an earlier run: recompute the table from it, calling no model.
+    ratings: str | None = None
+    # With ``ratings``: rater_ratings.csv files of earlier runs to measure agreement against.
+    rater_ratings: list[str] = Field(default_factory=list)
+    # Plan order on the rating sheet is shuffled per scene with this seed (raters see "Plan 1",
+    # "Plan 2", never the method).
+    sheet_seed: int = 0
+
+    @model_validator(mode="after")
+    def _check(self) -> TracesSuiteConfig:
+        if len(set(self.methods)) != len(self.methods):
+            raise ValueError(f"methods: duplicates in {self.methods}")
+        for key, name, field in (("path_prompt", "hamster_path", "quest"), ("rater_prompt", "trace_rating", "step")):
+            template = get_prompt(getattr(self, key))
+            if template.name != name or template.fields != (field,):
+                raise ValueError(f"{key}: {template.id} is not a {name} prompt (with the one field {{{field}}})")
+        if self.rater_ratings and not self.ratings:
+            raise ValueError("rater_ratings needs ratings=<filled ratings.csv> to compare with")
+        return self
+
+
 class EvaluateConfig(JobConfig):
-    suite: Literal["judge", "agreement", "embodied"] = "judge"
+    suite: Literal["judge", "agreement", "embodied", "traces"] = "judge"
     judge: JudgeConfig = Field(default_factory=JudgeConfig)
     datasets: list[DatasetConfig] = Field(default_factory=list)
     sources: dict[str, SourceConfig] = Field(default_factory=dict)
@@ -212,6 +305,44 @@ class EvaluateConfig(JobConfig):
     agreement: AgreementConfig = Field(default_factory=AgreementConfig)
     # suite=embodied: the block world, the planner and the executor (pipelines.embodied_suite).
     embodied: EmbodiedSuiteConfig = Field(default_factory=EmbodiedSuiteConfig)
+    # suite=traces: real scenes, a HAMSTER path per plan step, per-step ratings.
+    traces: TracesSuiteConfig = Field(default_factory=TracesSuiteConfig)
+
+    def models_in_use(self) -> list[tuple[str, ModelConfig]]:
+        if self.suite == "agreement":
+            return []
+        if self.suite == "embodied":
+            e = self.embodied
+            extra = [("embodied.coder", e.coder)] if e.coder and e.executor == "code" else []
+            if e.path_model and e.trace_paths:
+                extra.append(("embodied.path_model", e.path_model))
+            return [("embodied.planner", e.planner), *extra]
+        if self.suite == "traces":
+            t = self.traces
+            if t.ratings:  # recomputing a table from a filled sheet calls no model
+                return []
+            strategies = set(get_args(Strategy))
+            used = [("traces.planner", t.planner)] if any(m in strategies for m in t.methods) else []
+            used += [(f"sources.{m}.model", self.sources[m].model) for m in t.methods
+                     if isinstance(self.sources.get(m), GenerateSource | CheckpointSource)]
+            used.append(("traces.path_model", t.path_model))
+            return used + ([("traces.rater", t.rater)] if t.rater else [])
+        generating = [(f"sources.{name}.model", s.model) for name, s in self.sources.items()
+                      if isinstance(s, GenerateSource | CheckpointSource)]
+        return [("judge", self.judge.engine_config()), *generating]
+
+    def inputs_in_use(self) -> list[tuple[str, str]]:
+        if self.suite == "agreement":
+            return [(f"agreement.{kind}", path) for kind in ("human", "model")
+                    for path in getattr(self.agreement, kind)]
+        if self.suite == "embodied":
+            return []
+        if self.suite == "traces" and self.traces.ratings:
+            return [("traces.ratings", self.traces.ratings),
+                    *((f"traces.rater_ratings.{i}", p) for i, p in enumerate(self.traces.rater_ratings))]
+        if self.datasets:
+            return [(f"datasets.{d.name}.input", uri) for d in self.datasets for uri in d.inputs]
+        return super().inputs_in_use()
 
     @model_validator(mode="after")
     def _check(self) -> EvaluateConfig:

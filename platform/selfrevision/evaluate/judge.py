@@ -11,6 +11,8 @@ without a call. Each per-criterion outcome is ``target``, ``baseline``, ``tie``,
 Replies are parsed leniently: the first JSON object (code fences and chatter around it are
 fine), keys matched case- and punctuation-insensitively ("image grounded", "Image-Groundedness"),
 labels such as "a", "Plan B", "**Tie**"; when no JSON is found, ``Coverage: A`` lines are read.
+``judge.parsing=reference`` reads as the published judge did instead (:func:`parse_pairwise_reference`,
+:func:`clean_plan_reference`).
 """
 
 from __future__ import annotations
@@ -89,6 +91,40 @@ def parse_pairwise(text: str) -> tuple[dict[str, str | None], bool]:
     return labels, all(v is not None for v in labels.values())
 
 
+def parse_pairwise_reference(text: str) -> tuple[dict[str, str | None], bool]:
+    """As the published judge (llm_judge_eval.py): the whole reply must load as one JSON object
+    (else all five are unparsed); a criterion counts for a plan only if its value is exactly "A"
+    or "B", anything else (missing, "a", "Plan A") is a tie."""
+    try:
+        data = json.loads(text)
+    except ValueError:
+        data = None
+    if not isinstance(data, dict):
+        return dict.fromkeys(CRITERIA), False
+    return {c: data[c] if data.get(c) in ("A", "B") else "Tie" for c in CRITERIA}, True
+
+
+def _last_piece(text: str, tag: str) -> str:
+    pieces = [p.strip() for p in text.split(tag) if p.strip()]
+    return pieces[-1] if pieces else ""
+
+
+def clean_plan_reference(plan: str) -> str:
+    """A plan as the published judge cleaned it before judging: the text after ``</think>``, the
+    last non-empty part around ``<plan>`` and then ``</plan>``, ``|``-separated steps one per line."""
+    if "</think>" in plan:
+        plan = plan.split("</think>")[-1]
+    for tag in ("<plan>", "</plan>"):
+        if tag in plan:
+            plan = _last_piece(plan, tag)
+    if "|" in plan:
+        plan = "\n".join(line.strip() for line in plan.split("|"))
+    return plan.strip()
+
+
+PARSERS = {"tolerant": (parse_pairwise, None), "reference": (parse_pairwise_reference, clean_plan_reference)}
+
+
 def _score(value: Any) -> float | None:
     if isinstance(value, bool):
         return None
@@ -153,8 +189,9 @@ class PairwiseJudge:
         judge_id: str,
         orders: str = "both",
         seed: int = 0,
-        temperature: float = 0.0,
+        temperature: float | None = 0.0,
         replicate: int = 0,
+        parsing: str = "tolerant",
     ):
         self.asker = asker
         self.prompt = prompt
@@ -163,6 +200,8 @@ class PairwiseJudge:
         self.seed = seed
         self.temperature = temperature
         self.replicate = replicate
+        self.parsing = parsing
+        self.parse, self.clean = PARSERS[parsing]
 
     def _orders(self, task: PairTask) -> list[bool]:
         """For each order to judge: whether the target is Plan A."""
@@ -183,16 +222,19 @@ class PairwiseJudge:
             plan_b=plan_b,
             temperature=self.temperature,
             replicate=self.replicate,
+            **({"parsing": self.parsing} if self.parsing != "tolerant" else {}),
         )
         text = self.prompt.render(user_input=example.request, plan_a=plan_a, plan_b=plan_b)
         return Query(key, text, example.image_id)
 
     def judge(self, tasks: Sequence[PairTask]) -> list[PairVerdict]:
+        if self.clean:
+            tasks = [PairTask(t.example, self.clean(t.target), self.clean(t.baseline)) for t in tasks]
         plans = [
             [(a, self._query(t, a)) for a in self._orders(t)] if not same_plan(t.target, t.baseline) else []
             for t in tasks
         ]
-        answers = self.asker.ask([q for per_task in plans for _, q in per_task], parse_pairwise)
+        answers = self.asker.ask([q for per_task in plans for _, q in per_task], self.parse)
         return [self._verdict(per_task, answers) for per_task in plans]
 
     @staticmethod

@@ -10,8 +10,9 @@ merged) or from a pairs file (the Places CSV, the simulation set, block / hamste
 pairs parquet). A *plan source* maps the set's example keys to plans:
 
 - ``distill``: a column (``p0``, ``final_plan``) of ``<run>/<model>/shards``, optionally one
-  strategy; rows whose ``error`` is set have no plan. Extra inference calls per example are the
-  row's ``n_calls`` minus the one call that wrote p0 (``calls_per_example`` of the model's
+  strategy; rows whose ``error`` is set have no plan. Extra inference calls per example (+#Inf) are
+  the row's calls beyond the base plan, counted from its trace (best-of-N: 5 samples + 1
+  selection = 6); without a trace, ``n_calls`` minus one (``calls_per_example`` of the model's
   ``summary.json`` when the shards lack ``n_calls``).
 - ``generate``: plans a model writes now (GPT-4o on the paper's initial-plan prompt, a few-shot
   baseline), through any engine.
@@ -43,6 +44,7 @@ from selfrevision.config.errors import ConfigError
 from selfrevision.data.demo import demo_dataset_dir
 from selfrevision.data.images import ImageError, decode_image, read_image_bytes
 from selfrevision.data.pairs import example_id, read_pairs_csv, read_pairs_folder
+from selfrevision.distill.trace import count_extra_calls
 from selfrevision.engines import SamplingParams, build_engine
 from selfrevision.evaluate.cache import RecordCache, cache_key
 from selfrevision.evaluate.calls import Asker, Query
@@ -54,7 +56,7 @@ from selfrevision.evaluate.config import (
     SourceConfig,
 )
 from selfrevision.io import list_shards, read_shards
-from selfrevision.prompts import get_prompt, parse_plan
+from selfrevision.prompts import get_prompt, parse_plan, system_prompt_text
 
 log = logging.getLogger(__name__)
 
@@ -183,6 +185,15 @@ def read_distill_run(run: str) -> dict[str, pd.DataFrame]:
     return models
 
 
+def _extra_calls(trace: str | None, n_calls: float) -> float:
+    """+#Inf of one row: its calls beyond the base plan, read from the row's trace; a row without
+    one (older shards) counts every call but one."""
+    steps = json.loads(trace) if isinstance(trace, str) else []
+    if not steps:
+        return float(n_calls) - 1.0
+    return float(count_extra_calls(step.get("stage") for step in steps))
+
+
 def _summary_calls(path: Path) -> float | None:
     if not path.is_file():
         return None
@@ -304,7 +315,8 @@ def distill_plans(source: DistillSource, evalset: EvalSet) -> PlanSet | None:
     if source.plan == "p0":
         extra = dict.fromkeys(plans, 0.0)
     elif good["n_calls"].notna().all():
-        extra = {k: float(n) - 1.0 for k, n in zip(good["key"], good["n_calls"], strict=True)}
+        traces = good["trace"] if "trace" in good else [None] * len(good)
+        extra = {k: _extra_calls(t, n) for k, t, n in zip(good["key"], traces, good["n_calls"], strict=True)}
     strategy = source.strategy or (strategies[0] if len(strategies) == 1 else None)
     default_label = "p0" if source.plan == "p0" else STRATEGY_LABELS.get(strategy, strategy or source.plan)
     return PlanSet(source.label or default_label, source.model, plans, extra, errors=int(failed.sum()))
@@ -348,7 +360,7 @@ def generated_plans(
     else:
         instruction, system_prompt, temperature = (
             get_prompt(source.prompt),
-            source.system_prompt,
+            system_prompt_text(source.system_prompt),
             source.temperature,
         )
         identity = {

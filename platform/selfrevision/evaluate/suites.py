@@ -3,6 +3,8 @@
 ``judge`` (default): read the datasets, resolve every comparison's plans, judge all pairs in one
 pass (so batches stay full and shared pairs are asked once), aggregate, write the tables.
 ``agreement``: rater agreement between human annotation files and judge runs.
+``embodied``: the block world (``pipelines.embodied_suite``). ``traces``: HAMSTER paths for the
+steps of plans on real scenes, rated per step (``selfrevision.evaluate.traces``).
 
 Judging runs in the driver through the engine's own concurrency (the OpenAI engine keeps
 ``judge.max_concurrency`` requests in flight; a local judge batches on the driver's GPU) rather
@@ -185,19 +187,21 @@ def build_cells(cfg: EvaluateConfig, evalsets: dict[str, EvalSet], resolver: Pla
 
 def _judge_asker(cfg: EvaluateConfig, cache: RecordCache, images: ImageStore) -> Asker:
     judge = cfg.judge
-    seed = judge.replicate if judge.temperature > 0 else None
+    # A judge at the API's default temperature (null) samples: it gets a seed like any sampled one.
+    seed = judge.replicate if judge.temperature is None or judge.temperature > 0 else None
     return Asker(
         lambda: build_engine(judge.engine_config()),
         cache,
         images.load,
         SamplingParams(temperature=judge.temperature, max_tokens=judge.max_tokens, seed=seed),
         retry_sampling=SamplingParams(
-            temperature=max(judge.retry_temperature, judge.temperature),
+            temperature=max(judge.retry_temperature, judge.temperature or 0.0),
             max_tokens=judge.max_tokens,
             seed=judge.replicate,
         ),
         parse_retries=judge.parse_retries,
         batch_size=judge.batch_size,
+        image_last=judge.image_position == "last",
     )
 
 
@@ -319,6 +323,7 @@ def run_judge_suite(cfg: EvaluateConfig, ctx: RunContext) -> dict[str, Any]:
         cfg.seed,
         cfg.judge.temperature,
         cfg.judge.replicate,
+        cfg.judge.parsing,
     )
     try:
         tasks = [
@@ -440,10 +445,18 @@ def run_embodied_suite(cfg: EvaluateConfig, ctx: RunContext) -> dict[str, Any]:
     return run(cfg, ctx)
 
 
+def run_traces_suite(cfg: EvaluateConfig, ctx: RunContext) -> dict[str, Any]:
+    """The real-scene path-trace study (imported here: it builds on this module's plan sources)."""
+    from selfrevision.evaluate.traces import run_traces_suite as run
+
+    return run(cfg, ctx)
+
+
 SUITES: dict[str, Callable[[EvaluateConfig, RunContext], dict[str, Any]]] = {
     "judge": run_judge_suite,
     "agreement": run_agreement_suite,
     "embodied": run_embodied_suite,
+    "traces": run_traces_suite,
 }
 
 

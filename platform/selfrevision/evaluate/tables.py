@@ -113,7 +113,8 @@ def markdown_table1(results: list[ComparisonResult], title: str) -> str:
     lines += [
         "",
         "Cells: baseline-win % ⇔ target-win %; Imp. = Overall target-win − baseline-win "
-        "(bootstrap 95% interval over examples); +#Inf = extra inference calls per example.",
+        "(bootstrap 95% interval over examples); +#Inf = inference calls per example beyond the "
+        "base plan, target minus baseline (best-of-N: 5 samples + 1 selection = 6).",
         "",
     ]
     for r in results:

@@ -3,11 +3,18 @@
 pyarrow's own file systems come first; any other fsspec protocol (``memory://`` in tests, say) is
 wrapped for pyarrow. Object stores resolve a bucket's region when a file system is created, which
 must not happen once per image, so :func:`read_bytes` keeps one file system per bucket per process.
+
+S3 requests that fail transiently (503 SlowDown, 500, throttling, dropped connections) are retried
+by the AWS SDK inside pyarrow with exponential backoff. pyarrow allows 3 attempts, which a store
+shedding load (one request in ten refused, say) exhausts within a few hundred requests, and a run
+makes that many; every S3 file system made here allows ``AWS_MAX_ATTEMPTS`` attempts (the AWS
+SDKs' own variable; default :data:`S3_MAX_ATTEMPTS`).
 """
 
 from __future__ import annotations
 
 import functools
+import os
 import posixpath
 from pathlib import Path
 
@@ -15,6 +22,9 @@ import pyarrow as pa
 import pyarrow.fs as pafs
 
 from selfrevision.config.errors import ConfigError
+
+S3_MAX_ATTEMPTS = 10
+
 
 
 def is_remote(uri: str | Path) -> bool:
@@ -33,7 +43,7 @@ def resolve_filesystem(uri: str) -> tuple[pafs.FileSystem, str]:
     if "://" not in uri:
         return pafs.LocalFileSystem(), str(Path(uri).expanduser().resolve())
     try:
-        return pafs.FileSystem.from_uri(uri)
+        fs, path = pafs.FileSystem.from_uri(uri)
     except (pa.ArrowInvalid, ValueError):
         import fsspec
 
@@ -43,6 +53,18 @@ def resolve_filesystem(uri: str) -> tuple[pafs.FileSystem, str]:
         except (ImportError, ValueError) as exc:
             raise ConfigError(f"{uri!r}: no file system for {protocol}:// ({exc})") from None
         return pafs.PyFileSystem(pafs.FSSpecHandler(fs)), fs._strip_protocol(uri)
+    if isinstance(fs, pafs.S3FileSystem):
+        fs = _with_retries(fs)
+    return fs, path
+
+
+def _with_retries(fs: pafs.S3FileSystem) -> pafs.S3FileSystem:
+    """``fs`` (its region, endpoint and credentials as resolved from the URI) allowing ``AWS_MAX_ATTEMPTS`` attempts."""
+    text = os.environ.get("AWS_MAX_ATTEMPTS") or str(S3_MAX_ATTEMPTS)
+    if not text.isdigit() or int(text) < 1:
+        raise ConfigError(f"AWS_MAX_ATTEMPTS: got {text!r}; expected a whole number of attempts, at least 1")
+    options = fs.__reduce__()[1][0]  # the options pyarrow pickles the file system with
+    return pafs.S3FileSystem(**options, retry_strategy=pafs.AwsStandardS3RetryStrategy(max_attempts=int(text)))
 
 
 @functools.lru_cache(maxsize=64)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import posixpath
 import uuid
 from collections.abc import Iterable, Iterator, Sequence
 from typing import Any
@@ -21,6 +22,7 @@ import pyarrow as pa
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
+from selfrevision.io.faults import pause_point
 from selfrevision.io.filesystems import resolve_filesystem
 
 SHARD_GLOB_PREFIX = "part-"
@@ -139,10 +141,11 @@ def deduplicate_shards(uri: str, id_column: str = "example_id") -> int:
             continue
         dropped += len(ids) - len(keep)
         if keep:
-            kept = table.take(keep)
-            tmp = f"{path}.{uuid.uuid4().hex}.dedup.tmp"
-            pq.write_table(kept, tmp, filesystem=fs)
+            # A dot name, as ShardWriter's: readers skip it and remove_temporaries clears it after a kill.
+            tmp = posixpath.join(posixpath.dirname(path), f".{posixpath.basename(path)}.{uuid.uuid4().hex}.tmp")
+            pq.write_table(table.take(keep), tmp, filesystem=fs)
             fs.move(tmp, path)
         else:
             fs.delete_file(path)
+        pause_point("dedup")
     return dropped

@@ -1,16 +1,19 @@
-"""Ask a model about a batch of images, parse each reply, and retry only the replies that failed.
+"""Ask a model about one image, parse the reply, and ask again only if it did not parse.
 
-Both model stages (filter, goals) need the same thing: one engine call for the whole batch,
-then a second batched call for just the images whose reply did not parse (or whose request
-failed), and so on up to ``retries`` times. Retries sample at the retry temperature with a fresh
-seed, because asking a greedy model the same question again returns the same unusable text.
-What each image cost (attempts, tokens) is kept with its outcome so the job can account per stage.
+Both model stages (filter, goals) need the same thing for each image: one call, then, while the
+reply does not parse (or the request failed), another, up to ``retries`` times. Each image is its
+own coroutine on the engine's per-request path (:meth:`~selfrevision.engines.Engine.generate_async`),
+so a stage awaits all its images at once: the engine batches them or keeps its request lanes
+busy, and an image's retry goes out as soon as its own reply is in, not after the whole batch's.
+Retries sample at the retry temperature with a fresh seed, because asking a greedy model the same
+question again returns the same unusable text. What each image cost (attempts, tokens) is kept
+with its outcome so the job can account per stage.
 """
 
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from PIL import Image
@@ -42,53 +45,35 @@ def call_seed(seed: int, image_id: str, stage: str, attempt: int) -> int:
     return int.from_bytes(digest, "big") & 0x7FFFFFFF
 
 
-def ask(
+async def ask(
     engine: Engine,
-    images: Sequence[tuple[str, Image.Image]],
+    image_id: str,
+    image: Image.Image,
     prompt: str,
     cfg: CallConfig,
     parse: Callable[[str], ParseResult],
     seed: int,
     stage: str,
-) -> list[CallOutcome]:
-    """One outcome per ``(image_id, image)``: the image and ``prompt`` as one user turn, retried."""
-    outcomes: dict[int, CallOutcome] = {}
-    prompt_tokens = [0] * len(images)
-    completion_tokens = [0] * len(images)
-    todo = list(range(len(images)))
+) -> CallOutcome:
+    """The outcome of asking about ``image`` (keyed ``image_id``): the image and ``prompt`` as one
+    user turn, re-asked while the reply does not parse."""
+    prompt_tokens = completion_tokens = 0
     for attempt in range(cfg.retries + 1):
-        temperature = cfg.temperature if attempt == 0 else cfg.retry_temperature
-        requests = [
-            ChatRequest(
-                [user_message(image_part(images[i][1], key=images[i][0]), prompt)],
-                SamplingParams(
-                    temperature=temperature,
-                    top_p=cfg.top_p,
-                    max_tokens=cfg.max_tokens,
-                    seed=call_seed(seed, images[i][0], stage, attempt),
-                ),
-            )
-            for i in todo
-        ]
-        generations = engine.generate(requests) if requests else []
-        failed = []
-        for i, generation in zip(todo, generations):
-            prompt_tokens[i] += generation.prompt_tokens
-            completion_tokens[i] += generation.completion_tokens
-            engine_error = (
-                (generation.error or "request failed") if generation.finish_reason == "error" else None
-            )
-            parsed = (
-                ParseResult(None, False, "engine_error", engine_error)
-                if engine_error
-                else parse(generation.text)
-            )
-            outcomes[i] = CallOutcome(
-                parsed, generation.text, attempt + 1, prompt_tokens[i], completion_tokens[i], engine_error
-            )
-            if not parsed.ok:
-                failed.append(i)
-        todo = failed
-        if not todo:
+        request = ChatRequest(
+            [user_message(image_part(image, key=image_id), prompt)],
+            SamplingParams(
+                temperature=cfg.temperature if attempt == 0 else cfg.retry_temperature,
+                top_p=cfg.top_p,
+                max_tokens=cfg.max_tokens,
+                seed=call_seed(seed, image_id, stage, attempt),
+            ),
+        )
+        generation = await engine.generate_async(request)
+        prompt_tokens += generation.prompt_tokens
+        completion_tokens += generation.completion_tokens
+        engine_error = (generation.error or "request failed") if generation.finish_reason == "error" else None
+        parsed = ParseResult(None, False, "engine_error", engine_error) if engine_error else parse(generation.text)
+        outcome = CallOutcome(parsed, generation.text, attempt + 1, prompt_tokens, completion_tokens, engine_error)
+        if parsed.ok:
             break
-    return [outcomes[i] for i in range(len(images))]
+    return outcome

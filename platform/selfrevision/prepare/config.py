@@ -149,7 +149,9 @@ class PrepareConfig(JobConfig):
     output: OutputConfig = Field(default_factory=OutputConfig)
     # Keyed by model name or path; a model without a price reports tokens but no cost.
     pricing: dict[str, Price] = Field(default_factory=dict)
+    # Seconds between progress lines in the log (and W&B progress points).
     log_every_s: float = Field(10.0, gt=0)
+    # Draw a tqdm bar on a terminal (false: only the log lines).
     progress: bool = True
 
     @model_validator(mode="after")
@@ -174,6 +176,11 @@ class PrepareConfig(JobConfig):
         """The model a stage calls: the one its ``model`` names, else the first."""
         name = getattr(self, stage).model
         return next((m for m in self.models if m.name == name), self.models[0]) if name else self.models[0]
+
+    def models_in_use(self) -> list[tuple[str, ModelConfig]]:
+        stages = [s for s in ("filter", "goals") if s != "filter" or self.filter.enabled]
+        used = {self.stage_model(s).name for s in stages}
+        return [(f"models.{i}", m) for i, m in enumerate(self.models) if m.name in used]
 
     def price(self, model: ModelConfig) -> Price | None:
         return self.pricing.get(model.name) or self.pricing.get(model.path)

@@ -1,6 +1,7 @@
 """The paper's prompts as versioned templates, and tolerant parsers for what models reply."""
 
 from selfrevision.prompts.parsing import (
+    PARSERS,
     ParseResult,
     parse_critique,
     parse_json_reply,
@@ -8,13 +9,15 @@ from selfrevision.prompts.parsing import (
     parse_verify,
     plan_steps,
 )
-from selfrevision.prompts.templates import PROMPTS, PromptTemplate, get_prompt
+from selfrevision.prompts.templates import PROMPTS, PromptTemplate, get_prompt, system_prompt_text
 
 __all__ = [
+    "PARSERS",
     "PROMPTS",
     "ParseResult",
     "PromptTemplate",
     "get_prompt",
+    "system_prompt_text",
     "parse_critique",
     "parse_json_reply",
     "parse_plan",

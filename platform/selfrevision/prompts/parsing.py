@@ -170,3 +170,82 @@ def parse_verify(text: str | None) -> ParseResult:
     if match:
         return ParseResult(match.group(1).lower() == "yes", True, "search")
     return ParseResult(None, False, "failed", "no yes/no in answer")
+
+
+# --- The published code's reading (``parsing: reference``) ----------------------------------
+#
+# chan0park/SelfReVision (src/main_selfrevision.py, extract_plan_from_response,
+# extract_criticism_from_response and the verify check) reads replies more strictly than the
+# parsers above, and that changes which revisions are accepted, so the paper presets reproduce
+# it. Where the published code crashed (an empty verify answer) these return a failed parse.
+
+_GREEDY_OBJECT = re.compile(r"\{.*\}", re.DOTALL)
+_GREEDY_PLAN = re.compile(r"<plan>(.*)</plan>", re.DOTALL)
+_GREEDY_CRITIC = re.compile(r"<critic>(.*)</critic>", re.DOTALL)
+
+
+def _greedy_tagged(text: str, pattern: re.Pattern, tag: str) -> str | None:
+    if f"<{tag}>" not in text or f"</{tag}>" not in text:
+        return None
+    match = pattern.search(text)
+    if not match:
+        return None
+    return match.group(1).strip().replace(f"</{tag}>", "").replace(f"<{tag}>", "")
+
+
+def parse_plan_reference(text: str | None) -> ParseResult:
+    """A plan as the published code reads it: with ``{`` and ``}`` in the text, only JSON (the
+    greedy ``{...}`` span, key "Revised Plan" else "Plan"); otherwise only the greedy span from
+    the first ``<plan>`` to the last ``</plan>`` (exact, lower-case tags). No numbered-list, pipe
+    or unclosed-tag fallbacks; a failed parse carries the raw text. An empty plan is a failed
+    parse here (the published code accepted an empty string as a plan)."""
+    text = text or ""
+    value = None
+    method = "raw"
+    if "{" in text and "}" in text:
+        match = _GREEDY_OBJECT.search(text)
+        try:
+            data = json.loads(match.group(0)) if match else None
+        except ValueError:
+            data = None
+        if isinstance(data, dict):
+            key = next((k for k in ("Revised Plan", "Plan") if k in data), None)
+            if key is not None:
+                value = data[key] if isinstance(data[key], str) else str(data[key])
+                method = "json"
+    else:
+        value = _greedy_tagged(text, _GREEDY_PLAN, "plan")
+        method = "tags"
+    if value is None or not value.strip():
+        why = "empty plan" if value is not None else "no JSON plan or <plan>...</plan> span"
+        return ParseResult(text.strip(), False, "raw" if value is None else "empty", why)
+    return ParseResult(value, True, method)
+
+
+def parse_critique_reference(text: str | None) -> ParseResult:
+    """A critique as the published code reads it: the greedy ``<critic>`` ... last ``</critic>``
+    span, else the whole text (used as the critique, ``ok`` False). Empty is a failed parse (the
+    published code crashed on it)."""
+    text = text or ""
+    tagged = _greedy_tagged(text, _GREEDY_CRITIC, "critic")
+    if tagged is not None or not text.strip():
+        if tagged and tagged.strip():
+            return ParseResult(tagged, True, "tags")
+        return ParseResult("", False, "empty", "empty critique")
+    return ParseResult(text, False, "raw", "no <critic>...</critic> span")
+
+
+def parse_verify_reference(text: str | None) -> ParseResult:
+    """Yes only if the first whitespace-separated token, letters only, lower-cased, is "yes"
+    (so "I think yes" is no). An empty answer is a failed parse (the published code crashed)."""
+    tokens = (text or "").strip().lower().split()
+    if not tokens:
+        return ParseResult(None, False, "empty", "empty verify answer")
+    return ParseResult("".join(c for c in tokens[0] if c.isalpha()) == "yes", True, "first_token")
+
+
+# The two ways of reading loop replies (``loop.parsing``): plan, critique and verify parsers.
+PARSERS = {
+    "tolerant": (parse_plan, parse_critique, parse_verify),
+    "reference": (parse_plan_reference, parse_critique_reference, parse_verify_reference),
+}

@@ -173,9 +173,11 @@ Respond with only the number of the best plan.""")
 
 # --- Evaluation -----------------------------------------------------------------------------
 
-# The pairwise judge: the paper's five criteria as its annotation instructions state them, asking
-# for the JSON keys the published judge reads (A / B / Tie per criterion).
-JUDGE_PAIRWISE = PromptTemplate("judge_pairwise", "paper-v1", """\
+# The project's pairwise judge (the default): the paper's five criteria as its annotation
+# instructions state them, asking for the JSON keys the published judge reads (A / B / Tie per
+# criterion). Neither the paper's nor the published code's wording verbatim, hence "project";
+# the published judge's own prompt is judge_pairwise@authors-v1 below.
+JUDGE_PAIRWISE = PromptTemplate("judge_pairwise", "project-v1", """\
 You will be given a user input and two corresponding plans (Plan A and Plan B) with high-level steps that \
 can be used by a robot to respond to the user input in a specific setting. I will also provide an image of \
 the setting when available.
@@ -352,6 +354,400 @@ Never mention the image or the picture. Respond strictly in JSON format with 9 k
 'Steps1', 'Robot_Response1', 'User_Input2', 'Steps2', 'Robot_Response2', 'User_Input3', 'Steps3', \
 'Robot_Response3'. Do not use any markdown formatting or code block symbols (such as triple backticks).""")
 
+# --- Path-trace study (the authors' HAMSTER script and the HAMSTER path model) ---------------
+
+# The authors' action-restricted prompts for the real-world HAMSTER scenes, verbatim from
+# chan0park/SelfReVision, src/main_hamster.py (commit 3aaadda): first_prompt, self_criticism_prompt,
+# self_revision_prompt and final_question. Only "move", "place", "pick up and place", "pick up and
+# put", "put", "hit", "push" and "press" are allowed, one atomic action per step.
+INITIAL_PLAN_HAMSTER = PromptTemplate("initial_plan", "authors-hamster-v1", """\
+You are writing instructions for a robot in the image. Make a detailed plan which responds to the users input. You can only use the items you see in the given image and must make your plan specific to this setting. \n\
+
+Follow these rules:
+0. Only actions to use for plans: "move", "place", "pick up and place", "pick up and put", "put", "hit", "push", "press"
+1. Base your plan strictly on what is visible in the image. Do not make assumptions or use “if” statements where visual evidence is available.
+2. Use only one physical action per step. Avoid combining actions like "grasp and place" in a single step.
+3. Ground each step in spatial or physical reasoning if relevant (e.g., proximity, reachability, obstructions).
+4. Each step should be self-contained and atomic—either a perception, decision, or action.
+5. Do not speculate about tools or options not seen in the image.
+6. Avoid vague directives like “monitor,” “ensure,” or “check” unless grounded in specific sensor input or environmental cue visible in the image.
+
+You should respond with only the numbered plan which starts with "<plan>" and ends with "</plan>". \n\
+No other text should be outputted. Do not use any markdown formatting, code block symbols (such as triple backticks), headings, summaries, or nested bullet points
+
+User Input: {user_input}""")
+
+CRITIQUE_HAMSTER = PromptTemplate("critique", "authors-hamster-v1", """\
+You are reviewing a high-level plan for a robot based on a user request and an image of the environment.
+
+Your goal is to identify critical flaws, gaps, or missed opportunities that would significantly improve the plan’s feasibility, clarity, or alignment with the depicted environment in achieving the user's goal. Focus on major missing steps, unrealistic assumptions, or vague actions that reduce the quality of the plan. Avoid nitpicking or commenting on minor stylistic issues.
+
+Ground your feedback in the visual context and user intent. Prioritize issues that would materially impact the robot’s ability to execute the task successfully.
+
+Focus on criticizing:
+- Use of any actions that are not "move", "place", "pick up and place", "pick up and put", "put", "hit", "push", or "press"
+- Use of conditional statements where certainty is possible based on the image.
+- Multiple actions combined into one step (violates atomicity).
+- Missing perception steps or spatial reasoning (e.g., not checking for obstructions or visibility).
+- Any vague or speculative instructions not grounded in visual data.
+
+Output a clean, single-level numbered list of feedback enclosed between <critic> and </critic>. Each item should describe one clear issue or suggestion for meaningful improvement.
+
+Do not suggest rewordings or edits—focus only on diagnosing problems.
+
+User Input: {user_input}
+Current Plan: {current_plan}""")
+
+REVISE_HAMSTER = PromptTemplate("revise", "authors-hamster-v1", """\
+You are revising a high-level robot plan based on critical feedback, the user’s request, and an image of the environment.
+
+Use the feedback to address key flaws with substantive improvements. Focus on clarity, feasibility, and grounding the plan in the actual visual context. Prioritize corrections that enable the robot to effectively and realistically complete the task.
+
+Make **meaningful changes**, not surface-level edits. Omit redundant or overly detailed instructions that don't improve execution. Avoid speculative details unless they're clearly justified by the visual context.
+
+Focus on revising the plans by following these rules:
+- Only using the following actions for the plans: "move", "place", "pick up and place", "pick up and put", "put", "hit", "push", "press"
+- Removing unnecessary conditional logic by inferring from the image.
+- Making each step atomic (only one action or decision per step).
+- Adding missing perceptual/spatial reasoning where needed (e.g., line of sight, object accessibility).
+- Avoiding vague goals like “monitor” or “ensure” unless clearly tied to observable image context.
+- Achieve the goal of the user input.
+
+Output a clean, single-level numbered list of steps enclosed between <plan> and </plan>. Do not include titles, nested lists, extra commentary, or any formatting besides the numbering.
+
+User Input: {user_input}
+Current Plan: {current_plan}
+Feedback: {criticism}""")
+
+VERIFY_HAMSTER = PromptTemplate("verify", "authors-hamster-v1", """\
+You are comparing two sets of plans for a robot in the image.
+You will be given a user input and two high-level plans.
+Compare the two plans and respond with "yes" if Plan 2 better fulfills the user request than Plan 1; otherwise, respond with "no".
+Good plans generally use only items visible in the image and are specific to the setting shown.
+A better plan more effectively uses only items visible in the image and is more specific to the setting shown.
+It also demonstrates stronger coverage, more logical order, greater completeness, and better grounding in the image.
+Do not use any markdown formatting or code block symbols (such as triple backticks).
+
+User Input: {user_input}
+Plan 1: {initial_plan}
+Plan 2: {revised_plan}""")
+
+# The path model's question, verbatim from HAMSTER's example client (HAMSTER_beta,
+# gradio_server_example.py, send_request; the same text in the amburger66/HAMSTER_beta@4b578ff and
+# lee-su-yun/HAMSTER_beta@371c66d copies): the prompt the HAMSTER VLM was served with. The leading
+# newline is part of it.
+HAMSTER_PATH = PromptTemplate("hamster_path", "hamster-beta-v1", """
+In the image, please execute the command described in <quest>{quest}</quest>.
+Provide a sequence of points denoting the trajectory of a robot gripper to achieve the goal.
+Format your answer as a list of tuples enclosed by <ans> and </ans> tags. For example:
+<ans>[(0.25, 0.32), (0.32, 0.17), (0.13, 0.24), <action>Open Gripper</action>, (0.74, 0.21), <action>Close Gripper</action>, ...]</ans>
+The tuple denotes point x and y location of the end effector in the image. The action tags indicate gripper actions.
+Coordinates should be floats between 0 and 1, representing relative positions.
+Remember to provide points between <ans> and </ans> tags and think step by step.""")
+
+# The optional VLM rater of drawn paths (the paper's raters were people, so the wording is the
+# project's own). It describes the drawing of selfrevision.sim.traces.draw_path.
+TRACE_RATING = PromptTemplate("trace_rating", "project-v1", """\
+The picture shows a scene with a robot gripper's planned path drawn on it: the line runs from orange \
+(start) to blue (end), a filled green dot marks where the gripper closes on an object and a white ring \
+where it opens. The robot was asked to carry out this single step of a plan: "{step}"
+
+Would the gripper, following the drawn path, carry out this step correctly: the right object, the right \
+motion and the right place? Answer with only "yes" or "no".""")
+
+# --- The published code's own prompts (chan0park/SelfReVision, commit 3aaadda, src/) --------
+#
+# Where the authors' scripts worded a prompt differently from the paper's appendix (spacing,
+# quoting, the system turn, the block study's prompts, the judge), their text is reproduced here
+# verbatim as an "authors" version, so that conf/paper/ runs what the published code ran. The
+# "paper-v1" versions above stay the defaults. tests/fixtures/authors_prompts.json holds the same
+# texts rendered, for the tests to compare against.
+
+# Source: main_selfrevision.py, main_blocks.py and main_sft.py (every call, the system turn).
+SYSTEM_AUTHORS = PromptTemplate('system', 'authors-v1', (
+    "You're a helpful assistant and robot whose main role is to plan the steps the robot should take in response to the user's input."
+))
+
+# Qwen2.5-VL's chat template's own default system turn: what the train job sends by default, so
+# a checkpoint trained on Qwen and evaluated without a system turn sees the same prompt.
+SYSTEM_QWEN_DEFAULT = PromptTemplate("system", "qwen-default-v1", "You are a helpful assistant.")
+
+# Source: main_selfrevision.py, first_prompt.
+INITIAL_PLAN_AUTHORS = PromptTemplate('initial_plan', 'authors-v1', (
+    "You are writing instructions for a robot in the image. Make a detailed plan which responds to the users input. You can only use the items you see in the given image and must make your plan specific to this setting. \n"
+    "You should respond with only the numbered plan which starts with \"<plan>\" and ends with \"</plan>\". \n"
+    "No other text should be outputted. Do not use any markdown formatting, code block symbols (such as triple backticks), headings, summaries, or nested bullet points\n"
+    "\n"
+    "User Input: {user_input}"
+))
+
+# Source: main_selfrevision.py, self_criticism_prompt.
+CRITIQUE_AUTHORS = PromptTemplate('critique', 'authors-v1', (
+    "You are reviewing a high-level plan for a robot based on a user request and an image of the environment.\n"
+    "\n"
+    "Your goal is to identify critical flaws, gaps, or missed opportunities that would significantly improve the plan’s feasibility, clarity, or alignment with the depicted environment. Focus on major missing steps, unrealistic assumptions, or vague actions that reduce the quality of the plan. Avoid nitpicking or commenting on minor stylistic issues.\n"
+    "\n"
+    "Ground your feedback in the visual context and user intent. Prioritize issues that would materially impact the robot’s ability to execute the task successfully.\n"
+    "\n"
+    "Output a clean, single-level numbered list of feedback enclosed between <critic> and </critic>. Each item should describe one clear issue or suggestion for meaningful improvement.\n"
+    "\n"
+    "Do not suggest rewordings or edits—focus only on diagnosing problems.\n"
+    "\n"
+    "User Input: {user_input}\n"
+    "Current Plan: {current_plan}"
+))
+
+# Source: main_selfrevision.py, self_revision_prompt.
+REVISE_AUTHORS = PromptTemplate('revise', 'authors-v1', (
+    "You are revising a high-level robot plan based on critical feedback, the user’s request, and an image of the environment.\n"
+    "\n"
+    "Use the feedback to identify key flaws and address them with substantive improvements. Focus on clarity, feasibility, and grounding the plan in the actual visual context. Prioritize corrections that enable the robot to effectively and realistically complete the task.\n"
+    "\n"
+    "Make **meaningful changes**, not surface-level edits. Omit redundant or overly detailed instructions that don't improve execution. Avoid speculative details unless they're clearly justified by the visual context.\n"
+    "\n"
+    "Output a clean, single-level numbered list of steps enclosed between <plan> and </plan>. Do not include titles, nested lists, extra commentary, or any formatting besides the numbering.\n"
+    "\n"
+    "User Input: {user_input}\n"
+    "Current Plan: {current_plan}\n"
+    "Feedback: {criticism}"
+))
+
+# Source: main_selfrevision.py, final_question.
+VERIFY_AUTHORS = PromptTemplate('verify', 'authors-v1', (
+    "You are evaluating two sets of instructions for a robot in the image.\n"
+    "You will be given a user input and two high-level plans.\n"
+    "Compare the two plans and respond with \"yes\" if Plan 2 better fulfills the user request than Plan 1; otherwise, respond with \"no\".\n"
+    "Good plans generally use only items visible in the image and are specific to the setting shown.\n"
+    "A better plan more effectively uses only items visible in the image and is more specific to the setting shown.\n"
+    "It also demonstrates stronger coverage, more logical order, greater completeness, and better grounding in the image.\n"
+    "Do not use any markdown formatting or code block symbols (such as triple backticks).\n"
+    "\n"
+    "User Input: {user_input}\n"
+    "Plan 1: {initial_plan}\n"
+    "Plan 2: {revised_plan}"
+))
+
+# Source: llm_judge_eval.py, winrate_evaluation_prompt + the user input and plans it appends.
+JUDGE_PAIRWISE_AUTHORS = PromptTemplate('judge_pairwise', 'authors-v1', (
+    "You will be given a user input and two corresponding plans (Plan A and Plan B) with high-level steps that can be used by a robot to respond to the user input in a specific setting. I will also provide an image of the setting when available.\n"
+    "\n"
+    "Your task is to evaluate which plan is better based on the following criteria:\n"
+    "\n"
+    "### Coverage (Does the plan fully address the user input?)\n"
+    "- Does the plan thoroughly address all aspects of the user input without omissions?\n"
+    "- Does the plan cover the main points of the user input, or does it miss details?\n"
+    "\n"
+    "### Ordering (Is the plan well-ordered?)\n"
+    "- Is the sequence of steps logical and efficient?\n"
+    "- Would any reordering of steps improve the plan?\n"
+    "\n"
+    "### Completeness (Is the plan complete and informative?)\n"
+    "- Does the plan provide a complete picture of what needs to be done?\n"
+    "- Are the steps specific and detailed enough?\n"
+    "- Are there any gaps in the plan?\n"
+    "\n"
+    "### Image Grounded (Can this plan be carried out in the specific setting shown in the image?)**\n"
+    "- Are all objects and actions mentioned clearly present or possible in the given setting in the image? \n"
+    "- Is the plan specific and well grounded to the setting seen in the image?\n"
+    "\n"
+    "### Overall Assessment\n"
+    "- Considering all criteria above, which plan is better overall?\n"
+    "\n"
+    "For each of the five criteria (Coverage, Ordering, Completeness, Image-Grounded, and Overall), please:\n"
+    "1. Determine which plan is better (A, B, or Tie)\n"
+    "2. Provide a brief explanation (1-2 sentences) for your decision\n"
+    "\n"
+    "Respond strictly in JSON format with the following structure:\n"
+    "{{\n"
+    "  \"Coverage\": \"A or B or Tie\",\n"
+    "  \"Coverage_Explanation\": \"Brief explanation\",\n"
+    "  \"Ordering\": \"A or B or Tie\",\n"
+    "  \"Ordering_Explanation\": \"Brief explanation\",\n"
+    "  \"Completeness\": \"A or B or Tie\",\n"
+    "  \"Completeness_Explanation\": \"Brief explanation\",\n"
+    "  \"Image-Grounded\": \"A or B or Tie\", \n"
+    "  \"Image-Grounded_Explanation\": \"Brief explanation\",\n"
+    "  \"Overall\": \"A or B or Tie\",\n"
+    "  \"Overall_Explanation\": \"Brief explanation\"\n"
+    "}}\n"
+    "\n"
+    "Do not use any markdown formatting or code block symbols. Only output a valid JSON object.\n"
+    "\n"
+    "### **User Input**\n"
+    "\"{user_input}\"\n"
+    "\n"
+    "### **Plan A**\n"
+    "{plan_a}\n"
+    "\n"
+    "### **Plan B**\n"
+    "{plan_b}\n"
+))
+
+# Source: main_blocks.py, first_prompt.
+INITIAL_PLAN_BLOCKS = PromptTemplate('initial_plan', 'authors-blocks-v1', (
+    "\n"
+    "You are writing instructions for a robot to rearrange blocks into a meaningful shape or pattern based on a goal.\n"
+    "\n"
+    "Follow this process:\n"
+    "1. First, describe a high-level **layout plan** that assigns blocks to parts of the shape (e.g., \"eyes\", \"corners\", \"mouth\").\n"
+    "2. Then, write a detailed **movement plan** using exact coordinates to place each block to achieve the layout. \n"
+    "3. Use only listed items.\n"
+    "4. Use normalized coordinates in the range [0, 1] × [0, 1] (where (0, 0) is bottom-left and (1, 1) is top-right)\n"
+    "5. Not all blocks need to be used. Decide the optimal number of blocks to use to achieve the goal.\n"
+    "\n"
+    "Valid action format:\n"
+    "Move [object] to [coordinates] (e.g., \"Move the green block to [0.5, 0.4]\")\n"
+    "\n"
+    "Respond only with:\n"
+    "<layout>...</layout>\n"
+    "<plan>1...\n"
+    "2...</plan>\n"
+    "\n"
+    "Do not include any other text, formatting, or markdown, and the plan has to be a list of numbered steps.\n"
+    "\n"
+    "Examples:\n"
+    "Goal: Create a Y with the blocks provided\n"
+    "Items: red block, yellow block, brown block, purple block, green block\n"
+    "Plan: <plan>1. Move the red block to (.4,.1)\n"
+    "2. Move the yellow block to (.4,.3)\n"
+    "3. Move the green block to (.2,.5)\n"
+    "4. Move the brown block to (.6,.5)</plan>\n"
+    "\n"
+    "Goal: Create a circle with the blocks provided\n"
+    "Items: pink block, gray block, black block, red block, green block, brown block, blue block, and yellow block.\n"
+    "Plan: <plan>1. Move the red block to (.5,.95)\n"
+    "2. Move the yellow block to (.75,.85)\n"
+    "3. Move the green block to (.9,.5)\n"
+    "4. Move the brown block to (.75,.15)\n"
+    "5. Move the gray block to (.5, .05)\n"
+    "6. Move the blue block to (.25, .15)\n"
+    "7. Move the pink block to (.1, .5)\n"
+    "8. Move the black block to (.25, .85)</plan>\n"
+    "\n"
+    "Goal: {user_input}\n"
+    "Items: {items}\n"
+))
+
+# Source: main_blocks.py, self_criticism_prompt.
+CRITIQUE_BLOCKS = PromptTemplate('critique', 'authors-blocks-v1', (
+    "You are reviewing a robot's block placement plan (coordinates) based on the specified goal and the list of available blocks.\n"
+    "Your task is to identify **major flaws** that would prevent the robot from achieving the specified layout in the goal correctly. Prioritize issues on coordinates and object types. \n"
+    "\n"
+    "Follow these criteria:\n"
+    "1. Consider the layout implied by the goal (e.g., letter shape, smiley face).\n"
+    "2. Check if all necessary components are represented (e.g., two eyes).\n"
+    "3. Ensure block placements (coordinates) are placd to form the desired shape.\n"
+    "4. Watch for duplicate block references or contradictory actions.\n"
+    "5. The plan must only use the listed items and coordinates in the range [0, 1] × [0, 1] (where (0, 0) is bottom-left and (1, 1) is top-right).\n"
+    "6. Not all blocks need to be used. Decide the optimal number of blocks to use to achieve the goal.\n"
+    "7. Valid action format: Move [object] to [coordinates] (e.g., \"Move the green block to [0.5, 0.4]\")\n"
+    "\n"
+    "Examples of Good Plans:\n"
+    "Goal: Create a Y with the blocks provided\n"
+    "Items: red block, yellow block, brown block, purple block, green block\n"
+    "Plan: <plan>1. Move the red block to (.4,.1)\n"
+    "2. Move the yellow block to (.4,.3)\n"
+    "3. Move the green block to (.2,.5)\n"
+    "4. Move the brown block to (.6,.5)</plan>\n"
+    "\n"
+    "Goal: Create a circle with the blocks provided\n"
+    "Items: pink block, gray block, black block, red block, green block, brown block, blue block, and yellow block.\n"
+    "Plan: <plan>1. Move the red block to (.5,.95)\n"
+    "2. Move the yellow block to (.75,.85)\n"
+    "3. Move the green block to (.9,.5)\n"
+    "4. Move the brown block to (.75,.15)\n"
+    "5. Move the gray block to (.5, .05)\n"
+    "6. Move the blue block to (.25, .15)\n"
+    "7. Move the pink block to (.1, .5)\n"
+    "8. Move the black block to (.25, .85)</plan>\n"
+    "\n"
+    "Output a clean, single-level numbered list of feedback enclosed between <critic> and </critic>. Each item should describe one clear issue or suggestion for meaningful improvement.\n"
+    "\n"
+    "Goal: {user_input}\n"
+    "Items: {items}\n"
+    "Current Plan: {current_plan}"
+))
+
+# Source: main_blocks.py, self_revision_prompt.
+REVISE_BLOCKS = PromptTemplate('revise', 'authors-blocks-v1', (
+    "You are revising a robot's block placement plan based on a visual goal and critical feedback.\n"
+    "\n"
+    "Revise the plan as follows:\n"
+    "1. Correct the errors identified in the feedback.\n"
+    "2. Ensure all required blocks are placed in appropriate roles to fulfill the layout of the goal.\n"
+    "3. Keep the plan minimal but complete—do not omit essential steps or objects.\n"
+    "4. Omit redundant or overly detailed instructions that don't improve execution.\n"
+    "5. The plan must only use the listed items and coordinates in the range [0, 1] × [0, 1] (where (0, 0) is bottom-left and (1, 1) is top-right).\n"
+    "6. Not all blocks need to be used. Decide the optimal number of blocks to use to achieve the goal.\n"
+    "7. Valid action format: Move [object] to [coordinates] (e.g., \"Move the green block to [0.5, 0.4]\")\n"
+    "\n"
+    "Examples of Good Plans:\n"
+    "Goal: Create a Y with the blocks provided\n"
+    "Items: red block, yellow block, brown block, purple block, green block\n"
+    "Plan: <plan>1. Move the red block to (.4,.1)\n"
+    "2. Move the yellow block to (.4,.3)\n"
+    "3. Move the green block to (.2,.5)\n"
+    "4. Move the brown block to (.6,.5)</plan>\n"
+    "\n"
+    "Goal: Create a circle with the blocks provided\n"
+    "Items: pink block, gray block, black block, red block, green block, brown block, blue block, and yellow block.\n"
+    "Plan: <plan>1. Move the red block to (.5,.95)\n"
+    "2. Move the yellow block to (.75,.85)\n"
+    "3. Move the green block to (.9,.5)\n"
+    "4. Move the brown block to (.75,.15)\n"
+    "5. Move the gray block to (.5, .05)\n"
+    "6. Move the blue block to (.25, .15)\n"
+    "7. Move the pink block to (.1, .5)\n"
+    "8. Move the black block to (.25, .85)</plan>\n"
+    "\n"
+    "Output a clean, single-level numbered list of steps enclosed between <plan> and </plan>.\n"
+    "\n"
+    "Goal: {user_input}\n"
+    "Items: {items}\n"
+    "Current Plan: {current_plan}\n"
+    "Feedback: {criticism}"
+))
+
+# Source: main_blocks.py, final_question.
+VERIFY_BLOCKS = PromptTemplate('verify', 'authors-blocks-v1', (
+    "You are comparing two robot plans for arranging blocks to fulfill the specified visual goal.\n"
+    "\n"
+    "Your decision must be based on how well each plan uses the available blocks to form the correct **spatial layout** for the goal.\n"
+    "Follow these criteria:\n"
+    "1. Consider the layout implied by the goal (e.g., letter shape, smiley face).\n"
+    "2. Check if all necessary components are represented (e.g., two eyes).\n"
+    "3. Ensure block placements (coordinates) are placd to form the desired shape.\n"
+    "4. Avoid duplicate block references or contradictory actions.\n"
+    "5. The plan must only use the listed items and coordinates in the range [0, 1] × [0, 1] (where (0, 0) is bottom-left and (1, 1) is top-right).\n"
+    "6. Valid action format: Move [object] to [coordinates] (e.g., \"Move the green block to [0.5, 0.4]\")\n"
+    "\n"
+    "If Plan 2 creates a **more complete or accurate shape** than Plan 1, respond only with: yes\n"
+    "Otherwise, respond only with: no\n"
+    "\n"
+    "Do not include any extra text, explanation, or formatting.\n"
+    "\n"
+    "Goal: {user_input}\n"
+    "Items: {items}\n"
+    "Plan 1: {initial_plan}\n"
+    "Plan 2: {revised_plan}\n"
+    "Plan 2 is better than Plan 1: "
+))
+
+# Source: image_filtering.py, PROMPT (sent text first, then the image).
+IMAGE_FILTER_AUTHORS = PromptTemplate('image_filter', 'authors-v1', (
+    "\n"
+    "You are evaluating an image to decide whether it should be filtered out for data generation purposes. \n"
+    "An ideal image should provide clear environmental context for robots, as these images will be used to generate a list of tasks that robots can perform based on the given situation.\n"
+    "Specifically, images should be filtered out if they meet any of the following criteria:\n"
+    "1) too blurry (slight blurriness is acceptable if objects remain identifiable, but excessively blurry images should be excluded.), \n"
+    "2) too dark (some darkness is acceptable as long as objects can still be discerned. However, images that are too dark to identify objects should be filtered out.), \n"
+    "3) too zoomed-in (images that are overly focused on a single detail (e.g., close-ups of flowers or a single individual) and lack broader environmental context should be excluded.),\n"
+    "4) too far-out (images taken from too far away, like mroe than 100 feet away, or those that primarily capture abstract landscapes, making it difficult to infer meaningful tasks specific for the environment, should be filtered out).\n"
+    "\n"
+    "Please provide feedback for each criterion and the overall decision in JSON format as shown in the example below:\n"
+    "`{{\"blurry\":\"blurry/ok\",\"darkness\":\"too dark/quite dark/slightly dark/ok\", \"zoomed-in\": \"too zoomed-in/somewhat zoomed-in/ok\", \"far-out\":\"too far-out/somewhat far-out/ok\", \"decision\":\"keep/filter\"`}}\n"
+))
+
 PROMPTS: dict[str, PromptTemplate] = {
     p.id: p
     for p in (
@@ -367,6 +763,24 @@ PROMPTS: dict[str, PromptTemplate] = {
         IMAGE_FILTER,
         GOAL_GENERATION,
         GOAL_GENERATION_MANIPULATION,
+        INITIAL_PLAN_HAMSTER,
+        CRITIQUE_HAMSTER,
+        REVISE_HAMSTER,
+        VERIFY_HAMSTER,
+        HAMSTER_PATH,
+        TRACE_RATING,
+        SYSTEM_AUTHORS,
+        SYSTEM_QWEN_DEFAULT,
+        INITIAL_PLAN_AUTHORS,
+        CRITIQUE_AUTHORS,
+        REVISE_AUTHORS,
+        VERIFY_AUTHORS,
+        JUDGE_PAIRWISE_AUTHORS,
+        INITIAL_PLAN_BLOCKS,
+        CRITIQUE_BLOCKS,
+        REVISE_BLOCKS,
+        VERIFY_BLOCKS,
+        IMAGE_FILTER_AUTHORS,
     )
 }
 
@@ -378,10 +792,12 @@ DEFAULT_VERSION = {
     "verify": "paper-v1",
     "fewshot_plan": "paper-v1",
     "select_best": "project-v1",
-    "judge_pairwise": "paper-v1",
+    "judge_pairwise": "project-v1",
     "judge_rubric": "paper-v1",
     "image_filter": "paper-v1",
     "goal_generation": "paper-v1",
+    "hamster_path": "hamster-beta-v1",
+    "trace_rating": "project-v1",
 }
 
 
@@ -392,3 +808,14 @@ def get_prompt(ref: str) -> PromptTemplate:
         return PROMPTS[ref]
     except KeyError:
         raise ConfigError(f"unknown prompt {ref!r}; known prompts: {', '.join(sorted(PROMPTS))}") from None
+
+
+def system_prompt_text(ref: str | None) -> str | None:
+    """The text of a ``system@<version>`` template, or ``None`` for no system turn (``null`` or
+    empty: the model's chat template decides; Qwen2.5-VL's adds its own default)."""
+    if not ref:
+        return None
+    template = get_prompt(ref)
+    if template.name != "system":
+        raise ConfigError(f"{template.id} is a {template.name!r} prompt, not a system prompt (e.g. system@authors-v1)")
+    return template.text

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from selfrevision.config import StrictModel, load_config
 
@@ -51,12 +51,42 @@ class WorldSettings(StrictModel):
     camera: CameraSettings = Field(default_factory=CameraSettings)
 
 
+# The block colours (RGBA) a scene may use, one block per colour.
+PALETTE: dict[str, tuple[float, float, float, float]] = {
+    "red": (0.85, 0.12, 0.12, 1.0),
+    "orange": (1.0, 0.5, 0.05, 1.0),
+    "yellow": (0.95, 0.85, 0.1, 1.0),
+    "green": (0.12, 0.62, 0.2, 1.0),
+    "blue": (0.12, 0.32, 0.9, 1.0),
+    "purple": (0.55, 0.22, 0.75, 1.0),
+    "pink": (1.0, 0.55, 0.72, 1.0),
+    "brown": (0.5, 0.3, 0.12, 1.0),
+    "gray": (0.6, 0.6, 0.6, 1.0),
+    "cyan": (0.1, 0.8, 0.85, 1.0),
+}
+
+
 class SceneSpec(StrictModel):
-    """One initial scene: ``n_blocks`` uniquely coloured blocks placed by ``seed``."""
+    """One initial scene: ``n_blocks`` uniquely coloured blocks placed by ``seed``.
+
+    ``colours`` fixes which blocks the scene has, in the order the prompt lists them (e.g. the
+    authors' block images, conf/paper/blocks.yaml); ``null`` draws them from the seed too.
+    """
 
     name: str
     n_blocks: int = Field(ge=1, le=10)
     seed: int = 0
+    colours: list[str] | None = None
+
+    @model_validator(mode="after")
+    def _check(self) -> SceneSpec:
+        if self.colours is not None:
+            unknown = sorted(set(self.colours) - set(PALETTE))
+            if unknown:
+                raise ValueError(f"colours: unknown {unknown}; known: {', '.join(PALETTE)}")
+            if len(set(self.colours)) != len(self.colours) or len(self.colours) != self.n_blocks:
+                raise ValueError(f"colours: {self.n_blocks} distinct colours needed (got {self.colours})")
+        return self
 
 
 def _paper_scenes() -> list[SceneSpec]:

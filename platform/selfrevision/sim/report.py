@@ -18,7 +18,7 @@ from __future__ import annotations
 import csv
 import html
 import io
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -26,6 +26,8 @@ from pathlib import Path
 from selfrevision.config import ConfigError
 from selfrevision.evaluate.agreement import cohen_kappa
 from selfrevision.io import write_json_atomic, write_text_atomic
+from selfrevision.report import page
+from selfrevision.report.embodied import case_card, case_filters
 
 _TRUE = {"1", "yes", "y", "true", "t", "success", "pass"}
 _FALSE = {"0", "no", "n", "false", "f", "failure", "fail"}
@@ -104,29 +106,17 @@ def _write_csv(path: Path, rows: list[dict], fields: list[str]) -> None:
 
 
 def write_gallery(records: Sequence[dict], out_dir: str | Path, title: str = "Embodied cases") -> dict[str, Path]:
-    """``gallery.html`` (images relative to ``out_dir``) and ``labels.csv``, a sheet to label."""
+    """``gallery.html`` (every case, images linked relative to ``out_dir``, in the run reports' page
+    style) and ``labels.csv``, a sheet to label."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rows = []
-    for r in records:
-        verdict = "success" if r["auto_success"] else "failure"
-        human = "" if r.get("human_label") is None else ("success" if r["human_label"] else "failure")
-        note = html.escape(r.get("error") or "")
-        images = "".join(f'<td><img src="{html.escape(r[k])}" width="224"></td>' if r.get(k) else "<td></td>"
-                         for k in ("initial_image", "final_image"))
-        rows.append(
-            f"<tr class=\"{verdict}\"><td><code>{html.escape(r['key'])}</code><br>{html.escape(r['goal'])}"
-            f"<br>{r['n_blocks']} blocks</td>{images}<td>{verdict}<br>score {r.get('goal_score')}"
-            f"<br>looks most like: {html.escape(str(r.get('best_goal')))}<br>human: {human or '-'}"
-            f"<br><small>{note}</small></td></tr>")
-    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
-<style>body{{font-family:sans-serif}} td{{vertical-align:top;padding:4px}} tr.success td:last-child{{color:green}}
-tr.failure td:last-child{{color:#b00}}</style></head><body><h1>{html.escape(title)}</h1>
-<p>{len(records)} cases. Columns: case, initial scene, final scene, automatic verdict (score: lower is closer
-to the goal's template; success at or below the threshold). Label cases in <code>labels.csv</code>.</p>
-<table>{''.join(rows)}</table></body></html>"""
+    note = (f"{len(records)} cases: initial and final scene, automatic verdict (score: lower is closer to the "
+            "goal's template; success at or below the threshold). Label cases in labels.csv.")
+    options = {key: Counter(case_filters(r)[key] for r in records) for key in ("method", "verdict", "goal", "blocks")}
+    cards = page.cards(case_card(r, lambda rel: html.escape(rel)) for r in records)
     gallery = out / "gallery.html"
-    write_text_atomic(gallery, page)
+    write_text_atomic(gallery, page.render_page(title, str(out), [page.section("Cases", page.filter_bar(options)
+                                                                                + cards, note)]))
     sheet = out / "labels.csv"
     _write_csv(sheet, [{"key": r["key"], "goal": r["goal"], "auto_success": int(bool(r["auto_success"])),
                         "human_label": "", "notes": ""} for r in records],

@@ -15,22 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from selfrevision.sim.config import EmbodiedConfig, SceneSpec, WorldSettings
+from selfrevision.sim.config import PALETTE, EmbodiedConfig, SceneSpec, WorldSettings
 from selfrevision.sim.goals import GOALS, RAINBOW_ORDER, Goal
 from selfrevision.sim.world import BlockSpec
 
-PALETTE: dict[str, tuple[float, float, float, float]] = {
-    "red": (0.85, 0.12, 0.12, 1.0),
-    "orange": (1.0, 0.5, 0.05, 1.0),
-    "yellow": (0.95, 0.85, 0.1, 1.0),
-    "green": (0.12, 0.62, 0.2, 1.0),
-    "blue": (0.12, 0.32, 0.9, 1.0),
-    "purple": (0.55, 0.22, 0.75, 1.0),
-    "pink": (1.0, 0.55, 0.72, 1.0),
-    "brown": (0.5, 0.3, 0.12, 1.0),
-    "gray": (0.6, 0.6, 0.6, 1.0),
-    "cyan": (0.1, 0.8, 0.85, 1.0),
-}
 _MIN_RAINBOW = 4
 
 
@@ -40,10 +28,11 @@ def scene_blocks(spec: SceneSpec, world: WorldSettings) -> list[BlockSpec]:
         raise ValueError(f"scene {spec.name!r}: at most {len(PALETTE)} blocks (one per colour)")
     rng = np.random.default_rng(spec.seed)
     names = list(PALETTE)
-    while True:
-        colours = [names[i] for i in rng.permutation(len(names))[: spec.n_blocks]]
-        if sum(c in RAINBOW_ORDER for c in colours) >= min(_MIN_RAINBOW, spec.n_blocks):
-            break
+    colours = list(spec.colours or ())
+    while not colours:
+        drawn = [names[i] for i in rng.permutation(len(names))[: spec.n_blocks]]
+        if sum(c in RAINBOW_ORDER for c in drawn) >= min(_MIN_RAINBOW, spec.n_blocks):
+            colours = drawn
     block = world.block_size_m / world.mat_size_m  # a block's size in normalized units
     margin, gap = block, world.min_block_gap * block
     placed: list[np.ndarray] = []

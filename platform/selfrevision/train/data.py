@@ -28,7 +28,7 @@ from selfrevision.data.images import load_image
 from selfrevision.engines.image_cache import fit_pixel_budget
 from selfrevision.io import list_shards, read_shards, shard_schema
 from selfrevision.io.filesystems import join_uri
-from selfrevision.prompts import PromptTemplate, get_prompt
+from selfrevision.prompts import PromptTemplate, get_prompt, system_prompt_text
 from selfrevision.train.config import TrainConfig, TrainDataConfig
 
 IGNORE_INDEX = -100
@@ -65,13 +65,13 @@ class PromptSpec:
 def prompt_spec(cfg: TrainDataConfig) -> PromptSpec:
     if cfg.prompt_format == "bare_request":
         wrap = bool(cfg.wrap_plan_tags)
-        return PromptSpec("bare_request", cfg.system_prompt, None, wrap)
+        return PromptSpec("bare_request", system_prompt_text(cfg.system_prompt) or "", None, wrap)
     template = get_prompt(cfg.planning_prompt)
     if template.fields != ("user_input",):
         raise ConfigError(f"data.planning_prompt: {template.id} must take exactly one field, user_input "
                           f"(it takes {list(template.fields)})")
     wrap = True if cfg.wrap_plan_tags is None else cfg.wrap_plan_tags
-    return PromptSpec("planning_instruction", cfg.system_prompt, template.id, wrap, template)
+    return PromptSpec("planning_instruction", system_prompt_text(cfg.system_prompt) or "", template.id, wrap, template)
 
 
 def chat_messages(example: dict[str, Any]) -> tuple[list[dict], list[dict]]:

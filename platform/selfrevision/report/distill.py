@@ -1,0 +1,233 @@
+"""The distill run's report: the summary as charts, then example cards with every attempt.
+
+Built in one streaming pass over each model's shards (one shard in memory at a time, only the
+columns a card or a chart needs), so a 160K-example run costs what its largest shard costs:
+
+- charts come from aggregates updated per row (counters, not rows);
+- cards are a bounded sample per (model, outcome, error reason) group
+  (:class:`~selfrevision.report.page.Sample`, ``cards_per_group`` each, by example id), drawn
+  (thumbnails read) only for the rows that are still in the sample at the end.
+
+Engine time per stage is not in the trace (a step records tokens, not time), so the engine-time
+chart is per model: time inside engine calls against the examples' wall time.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import pyarrow.parquet as pq
+
+from selfrevision.io import list_shards
+from selfrevision.report import page
+from selfrevision.report.rundir import RunDir
+
+# Flags of an attempt that produced no revision (see selfrevision.distill.session.Session.revise).
+FAILED_ATTEMPT_FLAGS = {"empty_critique", "empty_revision", "unparsed_revision"}
+COLUMNS = ["example_id", "model", "strategy", "image_path", "image_bytes", "request", "p0", "final_plan",
+           "improved", "rounds", "n_calls", "prompt_tokens", "completion_tokens", "wall_time_s", "engine_time_s",
+           "trace", "error"]
+
+
+def _reason(error: str | None) -> str:
+    """The error's kind: the text before its first colon (as the job's summary counts reasons),
+    without the call index an engine error names, so one kind is one filter value."""
+    return page.slug(re.sub(r"\s*\(call \d+\)", "", error.split(":")[0])) if error else "none"
+
+
+def _outcome(row: dict[str, Any]) -> str:
+    return "error" if row["error"] else "improved" if row["improved"] else "not-improved"
+
+
+@dataclass
+class ModelStats:
+    """What the charts of one model need, accumulated row by row."""
+
+    rows: int = 0
+    errors: Counter = field(default_factory=Counter)
+    improved_by_rounds: Counter = field(default_factory=Counter)
+    not_improved: int = 0
+    calls: Counter = field(default_factory=Counter)
+    stage_calls: Counter = field(default_factory=Counter)
+    stage_prompt_tokens: Counter = field(default_factory=Counter)
+    stage_completion_tokens: Counter = field(default_factory=Counter)
+    engine_time_s: float = 0.0
+    wall_time_s: float = 0.0
+    # (shard mtime, rows in the shard): examples finished over the run
+    shard_times: list[tuple[float, int]] = field(default_factory=list)
+
+    def add(self, row: dict[str, Any], steps: list[dict[str, Any]]) -> None:
+        self.rows += 1
+        if row["error"]:
+            self.errors[_reason(row["error"])] += 1
+        elif row["improved"]:
+            self.improved_by_rounds[int(row["rounds"] or 0)] += 1
+        else:
+            self.not_improved += 1
+        if not row["error"]:
+            self.calls[int(row["n_calls"] or 0)] += 1
+        for step in steps:
+            stage = step.get("stage") or "?"
+            self.stage_calls[stage] += 1
+            self.stage_prompt_tokens[stage] += int(step.get("prompt_tokens") or 0)
+            self.stage_completion_tokens[stage] += int(step.get("completion_tokens") or 0)
+        self.engine_time_s += float(row["engine_time_s"] or 0.0)
+        self.wall_time_s += float(row["wall_time_s"] or 0.0)
+
+
+def _verdict_badge(step: dict[str, Any]) -> str:
+    if step.get("verdict") is None:
+        return ""
+    margin = f" margin {step['margin']:+.3f}" if step.get("margin") is not None else ""
+    return page.badge(f"{'yes' if step['verdict'] else 'no'}{margin}", "ok" if step["verdict"] else "bad")
+
+
+def _attempt_groups(steps: list[dict[str, Any]]) -> list[tuple[str, list[dict[str, Any]]]]:
+    """The trace after p0, one group per (round, attempt); calls outside an attempt stand alone."""
+    groups: list[tuple[Any, list[dict[str, Any]]]] = []
+    for step in steps:
+        if step.get("stage") == "initial_plan" and not step.get("round"):
+            continue  # p0: shown on its own
+        key = (step.get("round"), step.get("attempt")) if step.get("attempt") is not None else None
+        if key is not None and groups and groups[-1][0] == key:
+            groups[-1][1].append(step)
+        else:
+            groups.append((key, [step]))
+    titled = []
+    for key, members in groups:
+        first = members[0]
+        title = f"round {key[0]} · attempt {key[1]}" if key else f"round {first.get('round')} · {first['stage']}"
+        titled.append((title, members))
+    return titled
+
+
+def _accepted(members: list[dict[str, Any]]) -> bool | None:
+    """Whether an attempt's verify calls accepted it (a swapped call must say no); None: no verify."""
+    verdicts = [s for s in members if s.get("verdict") is not None]
+    if not verdicts:
+        return None
+    first, swapped = verdicts[0], [s for s in verdicts[1:] if s["stage"].endswith("_swapped")]
+    return bool(first["verdict"]) and not any(s["verdict"] for s in swapped)
+
+
+def _attempts_html(steps: list[dict[str, Any]]) -> str:
+    parts = []
+    for title, members in _attempt_groups(steps):
+        accepted = _accepted(members)
+        failed = any(s.get("flag") in FAILED_ATTEMPT_FLAGS for s in members)
+        state = (page.badge("accepted", "ok") if accepted else page.badge("rejected", "bad") if accepted is False
+                 else page.badge("failed", "bad") if failed else page.badge("no verify"))
+        body = "".join(
+            f"<div>{page.esc(s['stage'])} {_verdict_badge(s)}"
+            f"{page.badge(s['flag']) if s.get('flag') else ''}{page.pre(s['output']) if s.get('output') else ''}</div>"
+            for s in members)
+        parts.append(f"<details><summary>{page.esc(title)} {state}</summary>{body}</details>")
+    return "".join(parts)
+
+
+def _sampled(row: dict[str, Any], steps: list[dict[str, Any]]) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """What a sampled row keeps until its card is drawn: an input's image bytes (which may be
+    large) become their thumbnail at once; a path is read only if the row stays in the sample."""
+    data = row.pop("image_bytes", None)
+    if data:
+        row["thumbnail"] = page.thumbnail(data)
+    return row, steps
+
+
+def distill_card(row: dict[str, Any], steps: list[dict[str, Any]]) -> str:
+    outcome, reason = _outcome(row), _reason(row["error"])
+    thumb = row.get("thumbnail") or page.thumbnail(path=row.get("image_path"))
+    badges = page.badge(outcome, {"improved": "ok", "error": "bad"}.get(outcome, "")) + page.badge(
+        f"{row['n_calls']} calls · {row['rounds']} round{'' if row['rounds'] == 1 else 's'}")
+    body = [page.img(thumb, row.get("image_path") or ""), f"<p>{badges}</p>",
+            f"<p><b>Request</b>: {page.esc(row['request'])}</p>"]
+    if row["error"]:
+        body.append(f"<p><b>Error</b>: {page.esc(row['error'])}</p>")
+    if row["p0"] is not None:
+        body.append(f"<details><summary>p0</summary>{page.pre(row['p0'])}</details>")
+    if steps:
+        body.append(f"<details><summary>attempts ({len(steps)} calls)</summary>{_attempts_html(steps)}</details>")
+    if row["final_plan"] is not None:
+        body.append(f"<details open><summary>final plan (word diff against p0)</summary>"
+                    f"{page.word_diff(row['p0'], row['final_plan'])}</details>")
+    return page.card(f"{row['model']} · {row['example_id']}", "".join(body),
+                     {"model": page.slug(row["model"]), "outcome": outcome, "reason": reason})
+
+
+def _throughput(times: list[tuple[float, int]]) -> list[tuple[float, float]]:
+    if not times:
+        return []
+    times = sorted(times)
+    start, done, points = times[0][0], 0, []
+    for mtime, n in times:
+        done += n
+        points.append(((mtime - start) / 60.0, float(done)))
+    return points
+
+
+def _model_sections(name: str, stats: ModelStats, summary: dict[str, Any] | None) -> str:
+    rounds = {f"{r} round{'s' if r != 1 else ''}": n for r, n in sorted(stats.improved_by_rounds.items())}
+    rounds["not improved"] = stats.not_improved
+    calls = {str(k): n for k, n in sorted(stats.calls.items())}
+    tokens = {s: stats.stage_prompt_tokens[s] + stats.stage_completion_tokens[s] for s in stats.stage_calls}
+    time_split = {"inside engine calls": stats.engine_time_s,
+                  "rest of the examples' wall time": max(stats.wall_time_s - stats.engine_time_s, 0.0)}
+    stage_rows = [(s, stats.stage_calls[s], stats.stage_prompt_tokens[s], stats.stage_completion_tokens[s])
+                  for s in stats.stage_calls]
+    overview = page.key_values({k: v for k, v in (summary or {}).items()
+                                if k in ("input", "done", "ok", "errors", "improved", "improved_rate",
+                                         "calls_per_example", "examples_per_s", "strategy", "engine", "path")})
+    body = page.charts(
+        page.chart("examples by outcome (improved: by rounds run)", page.bar_chart(rounds)),
+        page.chart("calls per example (examples without error)", page.bar_chart(calls, colour=page.PALETTE[2])),
+        page.chart("tokens by stage (prompt + completion)", page.bar_chart(tokens, colour=page.PALETTE[1])),
+        page.chart("engine time, s (summed over examples)",
+                   page.bar_chart(time_split, colour=page.PALETTE[4], unit=" s")),
+        page.chart("examples finished over the run (by shard time)",
+                   page.line_chart({name: _throughput(stats.shard_times)}, x_label="minutes since the first shard",
+                                   y_label="examples")),
+        page.chart("errors by reason", page.bar_chart(dict(stats.errors.most_common()), colour=page.PALETTE[3])
+                   if stats.errors else "<p class=note>no errors</p>"),
+    )
+    return page.section(f"Model {name}: {stats.rows:,} examples", overview + body
+                        + page.table(["stage", "calls", "prompt tokens", "completion tokens"], stage_rows))
+
+
+def build(run: RunDir, summary: dict[str, Any], cards_per_group: int = page.DEFAULT_CARDS_PER_GROUP) -> str:
+    models = summary.get("models") or {}
+    names = [n for n in run.subdirs() if run.is_dir(n, "shards")]
+    sample = page.Sample(cards_per_group)
+    sections = []
+    for name in names:
+        stats = ModelStats()
+        shards = list_shards(run.uri(name, "shards"))
+        infos = run.fs.get_file_info(shards) if shards else []
+        for path, info in zip(shards, infos, strict=True):
+            present = set(pq.read_schema(path, filesystem=run.fs).names)
+            table = pq.read_table(path, filesystem=run.fs, columns=[c for c in COLUMNS if c in present])
+            stats.shard_times.append((info.mtime.timestamp() if info.mtime else 0.0, table.num_rows))
+            for row in table.to_pylist():
+                steps = json.loads(row["trace"] or "[]")
+                stats.add(row, steps)
+                sample.offer((name, _outcome(row), _reason(row["error"])), row["example_id"],
+                             lambda row=row, steps=steps: _sampled(row, steps))
+            del table
+        sections.append(_model_sections(name, stats, models.get(name) or run.json(name, "summary.json")))
+    chosen = [(group, distill_card(row, steps)) for group, (row, steps) in sample.items()]
+    options: dict[str, Counter] = {"model": Counter(), "outcome": Counter(), "reason": Counter()}
+    for (model, outcome, reason), _ in chosen:
+        options["model"][page.slug(model)] += 1
+        options["outcome"][outcome] += 1
+        options["reason"][reason] += 1
+    note = (f"At most {cards_per_group} cards per model, outcome and error reason: a uniform sample "
+            "(smallest hash of the example id), the same on every rebuild.")
+    sections.append(page.section("Examples", page.filter_bar(options, {"reason": "error reason"})
+                                 + page.cards(html for _, html in chosen), note))
+    status = summary.get("status", "?")
+    subtitle = (f"distill · {run.location} · status {status} · {summary.get('input', '?')} inputs · "
+                f"wall time {page.fmt(summary.get('wall_time_s'))} s")
+    return page.render_page("Distill run report", subtitle, sections)

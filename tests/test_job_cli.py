@@ -1,0 +1,249 @@
+"""The command line every job shares: ``--help``, ``print_config=true``, fail-fast checks, progress lines.
+
+The fail-fast tests run each job's real entry (``run_job`` with its schema and driver) in-process
+with ``ray.init`` replaced by a tripwire: a check that only fails after Ray started would trip it.
+"""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from selfrevision.config.schema import ModelConfig
+from selfrevision.engines.vllm_engine import CPU_SETTINGS
+from selfrevision.progress import Progress
+from selfrevision.runtime import run_job
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _job(name: str):
+    """(schema, driver) of a job, as its entry script wires them."""
+    if name == "distill":
+        from pipelines.distill_job import DistillConfig, run_distill
+        return DistillConfig, run_distill
+    if name == "prepare":
+        from pipelines.prepare_job import run_prepare
+        from selfrevision.prepare.config import PrepareConfig
+        return PrepareConfig, run_prepare
+    if name == "train":
+        from pipelines.train import run_train
+        from selfrevision.train.config import TrainConfig
+        return TrainConfig, run_train
+    from selfrevision.evaluate.config import EvaluateConfig
+    from selfrevision.evaluate.suites import run_evaluation
+    return EvaluateConfig, run_evaluation
+
+
+JOBS = ["distill", "prepare", "train", "evaluate"]
+
+
+@pytest.fixture
+def no_ray(monkeypatch):
+    import ray
+
+    def tripwire(*args, **kwargs):
+        raise AssertionError("Ray was started before the configuration was checked")
+
+    monkeypatch.setattr(ray, "init", tripwire)
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setenv("NETRC", "/nonexistent-netrc")
+
+
+def _fails_in_one_line(job: str, args: list[str], capsys, expect: str) -> str:
+    schema, main = _job(job)
+    code = run_job(job, schema, main, args)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2, err
+    assert len(err) == 1, err
+    assert err[0].startswith(f"{job}: ") and expect in err[0], err[0]
+    return err[0]
+
+
+# --------------------------------------------------------------------------- --help
+
+# One key per job, its default as a bare run uses it, and words of the comment written above it in
+# the schema (the help reads the schema's own source, so it cannot drift from the code).
+HELP_CASES = {
+    "distill": ("log_every_s", "float = 10.0", "Seconds between progress lines in the log"),
+    "prepare": ("log_every_s", "float = 10.0", "Seconds between progress lines"),
+    "train": ("data.keep", "finished|improved = finished", "Error rows are never used"),
+    "evaluate": ("judge.orders", "both|single = both", "a criterion is won only if both orders agree"),
+}
+
+
+@pytest.mark.parametrize("job", JOBS)
+@pytest.mark.timeout(120)
+def test_help_lists_keys_with_defaults_and_comments(job):
+    key, default, comment = HELP_CASES[job]
+    proc = subprocess.run([sys.executable, f"jobs/{job}.py", "--help"], cwd=REPO, capture_output=True,
+                          text=True, timeout=100)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    row = next(i for i, line in enumerate(lines) if line.split() and line.split()[0] == key)
+    assert default in lines[row]
+    assert comment in " ".join(line.strip() for line in lines[row + 1:row + 4])
+    assert "[top level]" in proc.stdout
+
+
+def test_help_for_one_section(capsys):
+    schema, main = _job("distill")
+    assert run_job("distill", schema, main, ["--help", "loop"]) == 0
+    out = capsys.readouterr().out
+    sections = [line.split("]")[0] + "]" for line in out.splitlines() if line.startswith("[")]
+    assert sections == ["[loop]", "[loop.verify]", "[loop.prompts]"]
+    assert "loop.max_rounds" in out and "models.N.path" not in out
+    assert "R: rounds at most" in out  # the comment above the field in distill/config.py
+
+
+def test_help_for_an_unknown_section_is_one_line_exit_2(capsys):
+    schema, main = _job("distill")
+    assert run_job("distill", schema, main, ["--help", "lop"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no section 'lop'" in err[0] and "loop" in err[0]
+
+
+def test_evaluate_help_section_is_not_a_suite_name(capsys):
+    from jobs.evaluate import main
+
+    assert main(["--help", "judge"]) == 0
+    out = capsys.readouterr().out
+    sections = [line.split("]")[0] + "]" for line in out.splitlines() if line.startswith("[")]
+    assert sections[0] == "[judge]" and all(s.startswith("[judge") for s in sections)
+
+
+# --------------------------------------------------------------------------- print_config
+
+def test_print_config_prints_the_resolved_config_and_runs_nothing(tmp_path, capsys, no_ray):
+    schema, main = _job("distill")
+    code = run_job("distill", schema, main, [f"output_dir={tmp_path}", "limit=3", "loop.strategy=crv_reference",
+                                             "print_config=true"])
+    assert code == 0
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert printed["limit"] == 3 and printed["loop"]["strategy"] == "crv_reference"
+    assert printed["models"][0]["path"] == "tiny:qwen2_5_vl"
+    assert list(tmp_path.iterdir()) == []  # no run folder, no config.yaml
+
+
+# --------------------------------------------------------------------------- fail fast
+
+def test_distill_vllm_without_a_gpu_names_the_key(tmp_path, capsys, no_ray):
+    import torch
+
+    if torch.cuda.device_count():
+        pytest.skip("this machine has a GPU")
+    line = _fails_in_one_line("distill", [f"output_dir={tmp_path}", "engine=vllm"], capsys, "models.0")
+    assert "needs 1 GPU" in line and "models.0.vllm.device=cpu" in line
+
+
+@pytest.mark.parametrize(("args", "expect"), [
+    (["models.0.path=tiny:nope"], "models.0.path: 'tiny:nope'"),
+    (["models.0.path=/no/such/checkpoint"], "models.0.path: '/no/such/checkpoint' is not a model folder"),
+    (["input=/no/such/pairs.csv"], "input: '/no/such/pairs.csv' does not exist"),
+    (["input=/no/such/*.parquet"], "matches no file"),
+    (["models.0.num_cpus=64"], "models.0.num_cpus: a replica asks for 64 CPUs"),
+    (["engine=openai", "model=gpt-4o"], "models.0.openai.api_key_env"),
+    (["wandb.mode=online"], "wandb.mode: online needs WANDB_API_KEY"),
+])
+def test_distill_checks_before_ray(tmp_path, capsys, no_ray, args, expect):
+    _fails_in_one_line("distill", [f"output_dir={tmp_path}", *args], capsys, expect)
+
+
+def test_a_local_openai_server_needs_no_key(tmp_path, no_ray):
+    from pipelines.distill_job import DistillConfig
+    from selfrevision.preflight import preflight
+
+    preflight(DistillConfig(output_dir=str(tmp_path), engine="openai", model="m",
+                            models=[{"openai": {"base_url": "http://127.0.0.1:9/v1"}}]))
+
+
+def test_prepare_without_an_api_key(tmp_path, capsys, no_ray):
+    images = tmp_path / "images"
+    images.mkdir()
+    line = _fails_in_one_line("prepare", [f"output_dir={tmp_path / 'runs'}", f"input={images}"], capsys,
+                              "models.0.openai.api_key_env")
+    assert "OPENAI_API_KEY" in line
+
+
+def test_prepare_checks_only_the_models_it_calls(tmp_path, no_ray):
+    from selfrevision.prepare.config import PrepareConfig
+
+    cfg = PrepareConfig(models=[{"name": "a", "path": "tiny:qwen2_5_vl"}, {"name": "b", "path": "tiny:gemma3"}],
+                        filter={"enabled": False}, goals={"model": "b"})
+    assert [key for key, _ in cfg.models_in_use()] == ["models.1"]
+
+
+def test_train_with_a_missing_checkpoint(tmp_path, capsys, no_ray):
+    _fails_in_one_line("train", [f"output_dir={tmp_path}", "model=./no-such-model", f"input={tmp_path}"], capsys,
+                       "models.0.path: './no-such-model'")
+
+
+def test_evaluate_judge_key_and_inputs(tmp_path, capsys, no_ray):
+    run = tmp_path / "distill-run"
+    run.mkdir()
+    _fails_in_one_line("evaluate", [f"output_dir={tmp_path / 'out'}", f"input={run}"], capsys,
+                       "judge.api_key_env: the openai engine at https://api.openai.com/v1")
+    _fails_in_one_line("evaluate", [f"output_dir={tmp_path / 'out'}", "judge.engine=transformers",
+                                    "judge.model=tiny:qwen2_5_vl", "datasets=[{name: a, input: /no/such/run}]"],
+                       capsys, "datasets.a.input: '/no/such/run' does not exist")
+
+
+def test_agreement_suite_needs_no_judge(tmp_path, no_ray):
+    from selfrevision.evaluate.config import EvaluateConfig
+    from selfrevision.preflight import preflight
+
+    ratings = tmp_path / "a.csv"
+    ratings.write_text("item_id,rater,Overall\n")
+    cfg = EvaluateConfig(suite="agreement", agreement={"human": [str(ratings)]})
+    assert cfg.models_in_use() == []
+    preflight(cfg)
+
+
+def test_cluster_wait_is_bounded_and_names_the_key(monkeypatch):
+    import ray
+
+    from pipelines.distill_job import DistillConfig
+    from selfrevision.config.errors import ConfigError
+    from selfrevision.preflight import wait_for_resources
+
+    cpu_node = [{"Alive": True, "Resources": {"CPU": 8.0}}]
+    monkeypatch.setattr(ray, "nodes", lambda: cpu_node)
+    cfg = DistillConfig(engine="vllm")
+    with pytest.raises(ConfigError, match=r"models\.0: a replica needs 1 CPU and 1 GPU on one node"):
+        wait_for_resources(cfg, wait_s=0.2, poll_s=0.05)
+    monkeypatch.setattr(ray, "nodes", lambda: [*cpu_node, {"Alive": True, "Resources": {"CPU": 4.0, "GPU": 1.0}}])
+    wait_for_resources(cfg, wait_s=0)
+
+
+# --------------------------------------------------------------------------- vllm.device: cpu
+
+def test_vllm_device_cpu_alone_brings_the_cpu_settings():
+    settings = ModelConfig(engine="vllm", vllm={"device": "cpu"}).vllm.for_device()
+    assert {k: getattr(settings, k) for k in CPU_SETTINGS} == CPU_SETTINGS
+    explicit = ModelConfig(engine="vllm", vllm={"device": "cpu", "max_model_len": 4096}).vllm.for_device()
+    assert explicit.max_model_len == 4096 and explicit.block_size == CPU_SETTINGS["block_size"]
+    gpu = ModelConfig(engine="vllm").vllm.for_device()
+    assert gpu.max_model_len == 8192 and gpu.multiprocessing is True and gpu.enforce_eager is False
+
+
+# --------------------------------------------------------------------------- progress
+
+def test_progress_lines_without_a_terminal(caplog):
+    now = [0.0]
+    caplog.set_level(logging.INFO, logger="selfrevision")
+    with Progress("distill", 1000, "ex", log_every_s=10, bar=False, clock=lambda: now[0]) as progress:
+        for _ in range(4):
+            now[0] += 5
+            progress.update(100, errors=1)
+    lines = [r.getMessage() for r in caplog.records]
+    # one line at 10 s and at 20 s, one at the end
+    assert lines == ["distill: 200/1,000 done (20.0%), 20.0 ex/s, ETA 40s, 2 errors",
+                     "distill: 400/1,000 done (40.0%), 20.0 ex/s, ETA 30s, 4 errors",
+                     "distill: 400/1,000 done (40.0%), 20.0 ex/s, ETA 30s, 4 errors"]
