@@ -47,8 +47,9 @@ def test_benchmark_job_runs_the_distill_and_efficiency_suites(tmp_path):
     loop, worker = efficiency["loop"], efficiency["worker"]
     assert 0 < loop["engine_share"] <= 1 and 0 < worker["engine_share"] <= 1
     assert efficiency["engine_share"] == worker["engine_share"]
-    # Same examples and loop through the job's worker: the same engine calls (one per loop step).
-    assert loop["engine_calls"] == worker["engine_calls"] == 1 + 3 * 2
+    # Same examples and loop through the job's worker: the same engine requests, each awaited on its
+    # own (p0, then two attempts of critique, revise, verify: 7 per example, 2 examples at this scale).
+    assert loop["engine_calls"] == worker["engine_calls"] == 2 * (1 + 3 * 2)
 
 
 @pytest.mark.slow

@@ -26,7 +26,6 @@ from selfrevision.config.errors import ConfigError
 S3_MAX_ATTEMPTS = 10
 
 
-
 def is_remote(uri: str | Path) -> bool:
     """Whether ``uri`` names a file system other than the local one (``s3://``, ``gs://``, ...)."""
     text = str(uri)
@@ -68,7 +67,9 @@ def _with_retries(fs: pafs.S3FileSystem) -> pafs.S3FileSystem:
 
 
 @functools.lru_cache(maxsize=64)
-def _bucket_filesystem(scheme_and_bucket: str) -> tuple[pafs.FileSystem, str]:
+def _bucket_filesystem(scheme_and_bucket: str, endpoint: str | None) -> tuple[pafs.FileSystem, str]:
+    """``endpoint`` is part of the key only: the same bucket name behind another endpoint (a new
+    local test server, another S3-compatible store) is another file system."""
     return resolve_filesystem(scheme_and_bucket)
 
 
@@ -78,6 +79,7 @@ def read_bytes(uri: str) -> bytes:
         return Path(uri.removeprefix("file://")).read_bytes()
     scheme, rest = uri.split("://", 1)
     bucket, _, key = rest.partition("/")
-    fs, root = _bucket_filesystem(f"{scheme}://{bucket}")
+    endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
+    fs, root = _bucket_filesystem(f"{scheme}://{bucket}", endpoint)
     with fs.open_input_stream(posixpath.join(root, key) if key else root) as handle:
         return handle.read()
