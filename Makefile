@@ -25,7 +25,7 @@ e2e: $(STAMP)
 
 test: lint test-main test-vllm
 
-# -rs lists every skip with its reason, --durations=15 the slowest tests (the suite stays under 45 minutes).
+# -rs lists every skip with its reason, --durations=15 the 15 slowest tests.
 # infra/setup-test-deps.sh: system packages some tests need (chromium for the report tests), only when missing.
 test-main: $(STAMP)
 	bash infra/setup-test-deps.sh

@@ -74,7 +74,7 @@ embodied:                 # suite=embodied: the block world (full schema and def
     path: tiny:qwen2_5_vl
     engine: transformers
     num_cpus: 1
-  methods: [p0, crv]      # distill loop strategies compared (Table 3 rows)
+  methods: [p0, crv]      # distill loop strategies compared (Table 4 rows)
   loop: {}                # the loop's defaults (500 tokens: an 8-block plan fits); the paper's: conf/paper/blocks.yaml
   executor: block         # block: parse "Move the red block to (.4,.1)"; code: code as policies in the sandbox
   coder: null             # null: the planner writes the code

@@ -1,11 +1,12 @@
 """``make e2e``: the four jobs chained on the built-in demo data, each run as ``python jobs/<job>.py``.
 
 prepare (the demo set's images) -> distill (the tiny Qwen2.5-VL) on prepare's ``pairs/`` -> train
-(2 Ray Train workers, a few steps) on distill's run folder -> evaluate (the exported checkpoint
-against distill's p0). The filter, the goal generation and the judge are an OpenAI-compatible
-server on 127.0.0.1 that this script starts and that answers in the paper's JSON formats (the
-test suite's scripted server, ``tests/fakes/openai_server.py``): a random-weight tiny model writes
-no parseable JSON, and the real GPT-4o needs a key and the network. Everything else is real.
+(2 Ray Train workers, a few steps) on distill's run folder -> evaluate (the exported checkpoint and
+distill's final plans, each against distill's p0). The filter, the goal generation and the judge
+are an OpenAI-compatible server on 127.0.0.1 that this script starts and that answers in the
+paper's JSON formats (the test suite's scripted server, ``tests/fakes/openai_server.py``): a
+random-weight tiny model writes no parseable JSON, and the real GPT-4o needs a key and the network.
+Everything else is real.
 
     python infra/e2e.py [--output-dir runs/e2e-<timestamp>]
 

@@ -4,7 +4,7 @@ For every case (scene x goal) the planner writes plans with each configured meth
 loop strategy: ``p0`` for the base model's plan, ``crv`` for SelfReVision, ...) from the case's
 initial image; the plans run in parallel Ray tasks, either parsed directly (the published block
 format) or turned into primitive-API code by a model and run in the sandbox; the final layouts are
-scored automatically. Writes the paper's Table 3 (success by model, method and block count), a
+scored automatically. Writes the paper's Table 4 (success by model, method and block count), a
 gallery with a labelling sheet, and, with ``embodied.trace_paths``, the per-step path-trace success.
 """
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+from collections.abc import Callable
 from typing import Any
 
 import pyarrow as pa
@@ -35,15 +36,15 @@ from pipelines.actor_pool import EngineFactory, model_pool
 from selfrevision.config.schema import ModelConfig
 from selfrevision.data.images import ImageError, read_image_bytes
 from selfrevision.engines import build_engine
-from selfrevision.prepare.calls import ask
+from selfrevision.prepare.calls import CallOutcome, ask
 from selfrevision.prepare.checks import check_image, model_image_bytes, open_model_image
-from selfrevision.prepare.config import ChecksConfig, FilterConfig, GoalsConfig, PrepareConfig, SourceConfig
+from selfrevision.prepare.config import CallConfig, ChecksConfig, FilterConfig, GoalsConfig, PrepareConfig, SourceConfig
 from selfrevision.prepare.filter import decide as filter_decision
 from selfrevision.prepare.filter import parse_filter_reply
 from selfrevision.prepare.goals import goal_pair_id, parse_goals
 from selfrevision.prepare.records import ERROR, FILTERED, KEPT, PENDING, decide, new_row, to_table
 from selfrevision.prepare.sources import CANDIDATE_SCHEMA, Listing, image_id, parquet_image
-from selfrevision.prompts import get_prompt
+from selfrevision.prompts import ParseResult, PromptTemplate, get_prompt
 
 
 def current_node_id() -> str:
@@ -137,29 +138,27 @@ class ModelStage:
         if "goals" in self.steps and row["status"] == PENDING:
             await self.run_goals(row, image)
 
+    async def _ask(self, row: dict, image: Image.Image, stage: str, prefix: str, prompt: PromptTemplate,
+                   cfg: CallConfig, parse: Callable[[str], ParseResult]) -> CallOutcome:
+        """Ask about ``row``'s image for ``stage`` and note what it cost in the row's ``<prefix>_*`` columns."""
+        outcome = await ask(self.engine, row["image_id"], image, prompt.render(), cfg, parse, self.seed, stage)
+        row.update({
+            f"{prefix}_reply": outcome.reply,
+            f"{prefix}_attempts": outcome.attempts,
+            f"{prefix}_prompt_tokens": outcome.prompt_tokens,
+            f"{prefix}_completion_tokens": outcome.completion_tokens,
+            f"{prefix}_model": self.model.name,
+            f"{prefix}_prompt": prompt.id,
+            "node_id": self.node_id,
+        })
+        return outcome
+
     async def run_filter(self, row: dict, image: Image.Image) -> None:
         keep_if = self.filter.keep_if
-        outcome = await ask(
-            self.engine,
-            row["image_id"],
-            image,
-            self.filter_prompt.render(),
-            self.filter,
-            lambda text: parse_filter_reply(text, keep_if),
-            self.seed,
-            "filter",
-        )
+        outcome = await self._ask(row, image, "filter", "filter", self.filter_prompt, self.filter,
+                                  lambda text: parse_filter_reply(text, keep_if))
         verdict = outcome.parsed.value if isinstance(outcome.parsed.value, dict) else None
-        row.update(
-            filter_reply=outcome.reply,
-            filter_attempts=outcome.attempts,
-            filter_prompt_tokens=outcome.prompt_tokens,
-            filter_completion_tokens=outcome.completion_tokens,
-            filter_model=self.model.name,
-            filter_prompt=self.filter_prompt.id,
-            node_id=self.node_id,
-            filter_verdict=json.dumps(verdict) if verdict is not None else None,
-        )
+        row["filter_verdict"] = json.dumps(verdict) if verdict is not None else None
         if outcome.engine_error:
             decide(row, ERROR, "filter", ["engine_error"], outcome.engine_error)
         elif outcome.ok:
@@ -175,25 +174,8 @@ class ModelStage:
 
     async def run_goals(self, row: dict, image: Image.Image) -> None:
         n = self.goals.requests_per_image
-        outcome = await ask(
-            self.engine,
-            row["image_id"],
-            image,
-            self.goal_prompt.render(),
-            self.goals,
-            lambda text: parse_goals(text, n),
-            self.seed,
-            "goals",
-        )
-        row.update(
-            goal_reply=outcome.reply,
-            goal_attempts=outcome.attempts,
-            goal_prompt_tokens=outcome.prompt_tokens,
-            goal_completion_tokens=outcome.completion_tokens,
-            goal_model=self.model.name,
-            goal_prompt=self.goal_prompt.id,
-            node_id=self.node_id,
-        )
+        outcome = await self._ask(row, image, "goals", "goal", self.goal_prompt, self.goals,
+                                  lambda text: parse_goals(text, n))
         if outcome.ok:
             row["goals"] = [
                 {

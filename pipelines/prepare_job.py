@@ -264,9 +264,8 @@ def run_prepare(
             for batch in dataset.iter_batches(batch_size=None, batch_format="pyarrow"):
                 rows = batch.drop_columns(["model_image"]).to_pylist()
                 writer.add(rows)
-                errors_before = stats.status[ERROR]
                 stats.add(rows)
-                progress.update(len(rows), errors=stats.status[ERROR] - errors_before,
+                progress.update(len(rows), errors=sum(r["status"] == ERROR for r in rows),
                                 kept=stats.status[KEPT], filtered=stats.status[FILTERED])
                 if time.time() - last_log >= cfg.log_every_s:
                     last_log = time.time()

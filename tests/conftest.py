@@ -1,4 +1,5 @@
-"""Shared fixtures: tiny real-architecture models, scene images, the reference data and free ports.
+"""Shared fixtures: tiny real-architecture models, scene images, the reference data, free ports
+and a module's local Ray instance.
 
 Tiny models are built once per test session into ``$SELFREVISION_CACHE`` when it is set (so
 repeated runs reuse them), else into a session temporary folder. The variable is exported for
@@ -111,6 +112,21 @@ def scene_images() -> list[Image.Image]:
         _scene((200, 200), (60, 120, 60), [(250, 250, 250), (10, 10, 10), (200, 200, 20)]).convert("L"),
         _scene((96, 64), (150, 40, 150), [(250, 120, 0)]).convert("RGBA"),
     ]
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    """A local Ray instance (2 CPUs) for one test module: started here unless one is running
+    already, stopped after the module only if started here. ``address="local"`` so a test never
+    joins a cluster that happens to run on the machine."""
+    import ray
+
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    if started:
+        ray.shutdown()
 
 
 @pytest.fixture

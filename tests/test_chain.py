@@ -25,8 +25,15 @@ import pandas as pd
 import pytest
 import ray
 
+from selfrevision.config import load_config
+from selfrevision.evaluate.config import EvaluateConfig
+from selfrevision.evaluate.judge import parse_pairwise
 from selfrevision.io import read_shards
-from selfrevision.runtime import REPO_ROOT
+from selfrevision.prepare.config import PrepareConfig
+from selfrevision.prepare.filter import decide, parse_filter_reply
+from selfrevision.prepare.goals import parse_goals
+from selfrevision.prompts import get_prompt
+from selfrevision.runtime import REPO_ROOT, conf_dir
 from tests.fakes.openai_server import FakeOpenAIServer, RecordedRequest
 from tests.fixtures import prepare_data as data
 from tests.fixtures.prepare_replies import PaperFormatServer
@@ -137,3 +144,27 @@ def test_prepare_distill_train_evaluate_hand_off_every_row(ray_local, tmp_path):
     [comparison] = json.loads((runs / "evaluate" / "results.json").read_text())["comparisons"]
     assert (comparison["target"], comparison["baseline"], comparison["n"], comparison["missing"]) == (
         "sft", f"{MODEL}:p0", len(distilled), 0)
+
+
+def test_the_e2e_teacher_keeps_every_image_gives_three_requests_and_prefers_the_longer_plan():
+    """``make e2e``'s scripted teacher (``infra/e2e.py``), as the README describes it, read by the real
+    parsers from the prompts the jobs send with their default configs: a prompt whose wording it no
+    longer recognises would send it the wrong reply and break the chain."""
+    scripted_reply = runpy.run_path(str(REPO_ROOT / "infra" / "e2e.py"))["scripted_reply"]
+
+    def ask(prompt: str) -> str:
+        return scripted_reply(RecordedRequest("POST", "/v1/chat/completions", {}, {"messages": [
+            {"role": "user", "content": [{"type": "image_url", "image_url": {"url": "data:,"}},
+                                         {"type": "text", "text": prompt}]}]}))
+
+    prepare = load_config(PrepareConfig, conf_dir() / "prepare.yaml", ["input=."])
+    verdict = parse_filter_reply(ask(get_prompt(prepare.filter.prompt).render()), prepare.filter.keep_if)
+    assert verdict.ok and decide(verdict.value, prepare.filter.keep_if).keep
+    goals = parse_goals(ask(get_prompt(prepare.goals.prompt).render()), prepare.goals.requests_per_image)
+    assert goals.ok and len(goals.value) == prepare.goals.requests_per_image == 3
+
+    judge = get_prompt(load_config(EvaluateConfig, conf_dir() / "evaluate.yaml", ["input=."]).judge.prompt)
+    short, long = "1. Look", "1. Walk to the table\n2. Pick up the cup"
+    for plan_a, plan_b, winner in [(long, short, "A"), (short, long, "B")]:
+        labels, ok = parse_pairwise(ask(judge.render(user_input="Tidy up", plan_a=plan_a, plan_b=plan_b)))
+        assert ok and set(labels.values()) == {winner}

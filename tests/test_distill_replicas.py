@@ -7,13 +7,10 @@ more than two requests in flight can only come from examples of several batches 
 
 from __future__ import annotations
 
-import csv
 import json
 from pathlib import Path
 
 import pytest
-import ray
-from PIL import Image
 
 from pipelines.actor_pool import model_pool
 from pipelines.distill_job import DistillConfig, run_distill
@@ -22,6 +19,7 @@ from selfrevision.config.schema import ModelConfig
 from selfrevision.io import list_shards, read_shards
 from selfrevision.runtime import REPO_ROOT, run_job
 from tests.fakes.openai_server import FakeOpenAIServer, RecordedRequest
+from tests.support.pairs import write_pairs
 
 EXAMPLES = 16
 PER_BATCH = 2
@@ -29,25 +27,8 @@ MAX_ACTIVE = 8
 
 
 @pytest.fixture(scope="module")
-def ray_local():
-    started = not ray.is_initialized()
-    if started:
-        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield
-    if started:
-        ray.shutdown()
-
-
-@pytest.fixture(scope="module")
 def pairs(tmp_path_factory) -> Path:
-    folder = tmp_path_factory.mktemp("pairs")
-    with open(folder / "requests.csv", "w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(["image", "request"])
-        for i in range(EXAMPLES):
-            Image.new("RGB", (64, 48), (i * 15, 100, 200 - i * 10)).save(folder / f"scene{i}.png")
-            writer.writerow([f"scene{i}.png", f"Put the cup number {i} in the sink."])
-    return folder
+    return write_pairs(tmp_path_factory.mktemp("pairs"), EXAMPLES)
 
 
 def reply(request: RecordedRequest) -> str:

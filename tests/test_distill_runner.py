@@ -24,7 +24,7 @@ from selfrevision.distill import (
     run_examples_lockstep,
     run_examples_one_by_one,
 )
-from selfrevision.engines import Engine, EngineError, build_engine
+from selfrevision.engines import DelegatingEngine, Engine, EngineError, build_engine
 from tests.fakes.scripted_engine import DelayedScriptedEngine, ScriptedCall, ScriptedEngine, prompt_name
 
 WINS_AT = {"A": 1, "B": 3, "C": 2, "D": 1, "E": 4, "F": 1}  # attempt whose revision wins, per request
@@ -66,6 +66,13 @@ def by_id(results):
     return {r.example_id: r for r in results}
 
 
+def read_as_needed(requests, pulled: list[tuple[str, float]]):
+    """``examples(requests)`` as a stream that notes in ``pulled`` each ``(example_id, time)`` read."""
+    for ex in examples(requests):
+        pulled.append((ex.example_id, time.perf_counter()))
+        yield ex
+
+
 def same_outcome(a, b):
     assert (a.final_plan, a.p0, a.improved, a.rounds, a.error) == (b.final_plan, b.p0, b.improved, b.rounds, b.error)
     assert [(s.stage, s.output, s.seed, s.verdict, s.flag) for s in a.trace] == \
@@ -92,15 +99,9 @@ def test_async_results_equal_the_lockstep_runner_whatever_the_timing():
 @pytest.mark.timeout(60)
 def test_a_finished_example_frees_its_slot_while_the_others_still_wait():
     pulled: list[tuple[str, float]] = []
-
-    def source():
-        for ex in examples("ABCD"):
-            pulled.append((ex.example_id, time.perf_counter()))
-            yield ex
-
     # B's calls are slow; A, C and D answer at once: C and D run through the slot A frees, while B waits.
     engine = make_engine(delay=lambda call: 0.15 if request_of(call) == "B" else 0.001)
-    results = list(run_examples(engine, source(), LoopConfig(max_active=2)))
+    results = list(run_examples(engine, read_as_needed("ABCD", pulled), LoopConfig(max_active=2)))
     # In lock step B (10 calls) would finish before C (7 calls, admitted after A's 4): A B C D.
     assert [r.example_id for r in results] == ["id-A", "id-C", "id-D", "id-B"]
     assert engine.max_examples_in_flight == 2  # the admission bound, never exceeded
@@ -114,16 +115,11 @@ def test_a_finished_example_frees_its_slot_while_the_others_still_wait():
 
 @pytest.mark.timeout(60)
 def test_async_runner_reads_no_example_ahead_of_a_free_slot():
-    pulled = []
-
-    def source():
-        for ex in examples("ABCDEF"):
-            pulled.append(ex.example_id)
-            yield ex
-
-    stream = run_examples(make_engine(delay=lambda call: 0.0), source(), LoopConfig(max_active=2))
+    pulled: list[tuple[str, float]] = []
+    engine = make_engine(delay=lambda call: 0.0)
+    stream = run_examples(engine, read_as_needed("ABCDEF", pulled), LoopConfig(max_active=2))
     first = next(stream)
-    assert first.example_id == "id-A" and pulled == ["id-A", "id-B"]
+    assert first.example_id == "id-A" and [e for e, _ in pulled] == ["id-A", "id-B"]
     rest = list(stream)
     assert sorted(r.example_id for r in [first, *rest]) == [f"id-{r}" for r in "ABCDEF"]
 
@@ -196,15 +192,9 @@ def test_each_engine_call_gets_the_pending_calls_of_all_active_examples():
 
 
 def test_max_active_bounds_the_batch_and_new_examples_stream_in():
-    pulled = []
-
-    def source():
-        for ex in examples("ABCDEF"):
-            pulled.append(ex.example_id)
-            yield ex
-
+    pulled: list[tuple[str, float]] = []
     engine = make_engine()
-    stream = run_examples_lockstep(engine, source(), LoopConfig(max_active=2))
+    stream = run_examples_lockstep(engine, read_as_needed("ABCDEF", pulled), LoopConfig(max_active=2))
     first = next(stream)
     assert first.example_id == "id-A" and len(pulled) == 2  # nothing read ahead of need
     results = [first, *stream]
@@ -268,14 +258,14 @@ def test_lockstep_runner_accepts_a_finite_list_and_an_empty_input():
 # --- the real thing: a tiny random-weight Qwen2.5-VL through the transformers engine -------------
 
 
-class Parseable(Engine):
+class Parseable(DelegatingEngine):
     """Delegates every call to a real engine, then wraps its (degenerate: random weights emit
     newlines) text in the tags the loop reads, adding the real prompt length so plans differ
     per example and stage. Batching, padding, images and the verify decisions (logprob mode)
     all stay the real engine's."""
 
     def __init__(self, engine: Engine) -> None:
-        self.engine = engine
+        super().__init__(engine)
         self.raw: list[str] = []
 
     def _wrap(self, request, g):
@@ -290,12 +280,6 @@ class Parseable(Engine):
 
     async def generate_async(self, request):
         return self._wrap(request, await self.engine.generate_async(request))
-
-    def score_choices(self, requests, choices):
-        return self.engine.score_choices(requests, choices)
-
-    async def score_choices_async(self, request, choices):
-        return await self.engine.score_choices_async(request, choices)
 
 
 @pytest.mark.slow

@@ -192,9 +192,16 @@ def test_s3_attempts_come_from_aws_max_attempts(monkeypatch):
     monkeypatch.setenv("AWS_MAX_ATTEMPTS", "0")
     with pytest.raises(ConfigError, match="AWS_MAX_ATTEMPTS: got '0'"):
         resolve_filesystem("s3://bucket/runs?region=us-east-1")
+    # The file system keeps no readable record of its retry strategy: record the attempts it is made with.
+    attempts, strategy = [], pafs.AwsStandardS3RetryStrategy
+    monkeypatch.setattr(pafs, "AwsStandardS3RetryStrategy",
+                        lambda max_attempts: attempts.append(max_attempts) or strategy(max_attempts=max_attempts))
     monkeypatch.delenv("AWS_MAX_ATTEMPTS")
     fs, path = resolve_filesystem("s3://bucket/runs?region=us-east-1")
     assert isinstance(fs, pafs.S3FileSystem) and fs.region == "us-east-1" and path == "bucket/runs"
+    monkeypatch.setenv("AWS_MAX_ATTEMPTS", "4")
+    resolve_filesystem("s3://bucket/runs?region=us-east-1")
+    assert attempts == [10, 4]  # the README's default, then the variable's value
 
 
 @pytest.mark.slow

@@ -132,6 +132,15 @@ def test_print_config_prints_the_resolved_config_and_runs_nothing(tmp_path, caps
     assert list(tmp_path.iterdir()) == []  # no run folder, no config.yaml
 
 
+def test_print_config_alone_is_true_and_a_value_not_boolean_is_exit_2(tmp_path, capsys, no_ray):
+    schema, main = _job("distill")
+    assert run_job("distill", schema, main, [f"output_dir={tmp_path}", "print_config"]) == 0
+    assert yaml.safe_load(capsys.readouterr().out)["output_dir"] == str(tmp_path)
+    _fails_in_one_line("distill", [f"output_dir={tmp_path}", "print_config=maybe"], capsys,
+                       "key 'print_config': got 'maybe'; expected true or false")
+    assert list(tmp_path.iterdir()) == []  # neither ran the job
+
+
 # --------------------------------------------------------------------------- fail fast
 
 def test_distill_vllm_without_a_gpu_names_the_key(tmp_path, capsys, no_ray):
@@ -154,6 +163,12 @@ def test_distill_vllm_without_a_gpu_names_the_key(tmp_path, capsys, no_ray):
 ])
 def test_distill_checks_before_ray(tmp_path, capsys, no_ray, args, expect):
     _fails_in_one_line("distill", [f"output_dir={tmp_path}", *args], capsys, expect)
+
+
+def test_an_output_folder_that_cannot_be_written_names_the_key(tmp_path, capsys, no_ray):
+    blocked = tmp_path / "a-file" / "runs"  # its parent is a file: no folder can be made there (even as root)
+    blocked.parent.write_text("")
+    _fails_in_one_line("distill", [f"output_dir={blocked}"], capsys, f"cannot write to output_dir={str(blocked)!r}")
 
 
 def test_a_local_openai_server_needs_no_key(tmp_path, no_ray):
@@ -193,6 +208,9 @@ def test_evaluate_judge_key_and_inputs(tmp_path, capsys, no_ray):
     _fails_in_one_line("evaluate", [f"output_dir={tmp_path / 'out'}", "judge.engine=transformers",
                                     "judge.model=tiny:qwen2_5_vl", "datasets=[{name: a, input: /no/such/run}]"],
                        capsys, "datasets.a.input: '/no/such/run' does not exist")
+    _fails_in_one_line("evaluate", [f"output_dir={tmp_path / 'out'}", f"input={run}", "judge.engine=transformers",
+                                    "judge.model=./no-such-judge"],
+                       capsys, "judge.model: './no-such-judge' is not a model folder")
 
 
 def test_agreement_suite_needs_no_judge(tmp_path, no_ray):
@@ -216,6 +234,7 @@ def test_cluster_wait_is_bounded_and_names_the_key(monkeypatch):
     cpu_node = [{"Alive": True, "Resources": {"CPU": 8.0}}]
     monkeypatch.setattr(ray, "nodes", lambda: cpu_node)
     cfg = DistillConfig(engine="vllm")
+    assert cfg.ray.resource_wait_s == 120  # the README's default wait
     with pytest.raises(ConfigError, match=r"models\.0: a replica needs 1 CPU and 1 GPU on one node"):
         wait_for_resources(cfg, wait_s=0.2, poll_s=0.05)
     monkeypatch.setattr(ray, "nodes", lambda: [*cpu_node, {"Alive": True, "Resources": {"CPU": 4.0, "GPU": 1.0}}])

@@ -163,9 +163,29 @@ def test_concurrency_is_bounded_and_order_preserved(api_key):
 
 
 @pytest.mark.timeout(60)
-def test_awaited_requests_fill_every_lane_from_any_event_loop(api_key):
+def test_a_request_backing_off_frees_its_lane(api_key):
+    busy_once = set()
+
     def responder(request):
-        return Reply(200, f"answer to {request.texts()[0]}", delay_s=0.1)
+        text = request.texts()[0]
+        if text == "first" and text not in busy_once:
+            busy_once.add(text)
+            return Reply(503, "busy", {"Retry-After": "0.3"})
+        return f"echo {text}"
+
+    with FakeOpenAIServer(responder) as server, make_engine(server, max_concurrency=1, backoff_max_s=5.0) as engine:
+        gens = engine.generate([ask("first"), ask("second")])
+    assert [g.text for g in gens] == ["echo first", "echo second"]
+    # One lane: "second" went out while "first" waited out its Retry-After, not after it.
+    assert [r.texts()[0] for r in server.requests] == ["first", "second", "first"]
+
+
+@pytest.mark.timeout(60)
+def test_awaited_requests_fill_every_lane_from_any_event_loop(api_key):
+    # Long enough that all 8 lanes overlap even when the client needs ~15 ms a request to send them
+    # (at 0.1 s, 7 of 8 on this 2-core machine): the bound is the engine's, not the CPU's.
+    def responder(request):
+        return Reply(200, f"answer to {request.texts()[0]}", delay_s=0.5)
 
     async def ask_all(engine, prompts):
         return await asyncio.gather(*(engine.generate_async(ask(p)) for p in prompts))

@@ -14,7 +14,6 @@ import pyarrow as pa
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 import pytest
-import ray
 from PIL import Image
 
 from pipelines.prepare_job import run_prepare
@@ -86,16 +85,6 @@ EXPECTED = {
     "small.jpg": ("filtered", "checks", ["too_small"]),
     "bomb.png": ("error", "checks", ["too_large"]),
 }
-
-
-@pytest.fixture(scope="module")
-def ray_local():
-    started = not ray.is_initialized()
-    if started:
-        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield
-    if started:
-        ray.shutdown()
 
 
 @pytest.fixture(scope="module")

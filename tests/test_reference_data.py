@@ -102,8 +102,7 @@ def test_a_file_that_is_not_the_published_one_is_refused_and_not_written(release
 @pytest.mark.timeout(120)
 def test_the_command_line_checks_against_the_pinned_release(tmp_path):
     """The documented command, with ``--base-url`` at a server holding other content under the
-    release's names: it refuses with one line and exit 1 (and the pinned checksums are the ones
-    of the published files, checked against a local copy when one is beside the checkout)."""
+    release's names: it refuses with one line and exit 1, and its default URL is the pinned commit's."""
     site = tmp_path / "site" / "validation-data"
     site.mkdir(parents=True)
     (site / "block_eval.csv").write_text("User_Input,Image_Path,items\n")

@@ -16,9 +16,9 @@ import base64
 import io
 import json
 import os
+import shlex
 import shutil
 import subprocess
-import tempfile
 import tracemalloc
 from pathlib import Path
 
@@ -40,9 +40,9 @@ from tests.fakes.openai_server import FakeOpenAIServer
 from tests.fakes.scripted_engine import ScriptedEngine
 from tests.test_evaluate_job import KEY, KEY_ENV, make_distill_run, responder
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-needs_chromium = pytest.mark.skipif(not Path(CHROMIUM).exists(),
-                                    reason="chromium missing: run infra/setup-test-deps.sh (make test does)")
+CHROMIUM = shutil.which("chromium")
+needs_chromium = pytest.mark.skipif(CHROMIUM is None,
+                                    reason="no chromium on PATH: run infra/setup-test-deps.sh (make test does)")
 SCREENSHOTS = os.environ.get("SELFREVISION_REPORT_SCREENSHOTS")
 
 
@@ -56,8 +56,7 @@ class Browser:
         flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
                  f"--user-data-dir={profile}", "--remote-debugging-pipe", "--hide-scrollbars"]
-        command = " ".join([CHROMIUM, *flags, "about:blank",
-                            f"3<&{self._to_child_r}", f"4>&{self._from_child_w}"])
+        command = f"{shlex.join([CHROMIUM, *flags, 'about:blank'])} 3<&{self._to_child_r} 4>&{self._from_child_w}"
         self.proc = subprocess.Popen(["bash", "-c", f"exec {command}"],
                                      pass_fds=(self._to_child_r, self._from_child_w),
                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -147,12 +146,11 @@ class Browser:
 
 @pytest.fixture
 def browser(tmp_path):
-    with tempfile.TemporaryDirectory(prefix="chromium-profile-") as profile:
-        b = Browser(Path(profile))
-        try:
-            yield b
-        finally:
-            b.close()
+    b = Browser(tmp_path / "chromium-profile")
+    try:
+        yield b
+    finally:
+        b.close()
 
 
 def visible_cards(b: Browser) -> list[dict]:
@@ -161,8 +159,16 @@ def visible_cards(b: Browser) -> list[dict]:
 
 
 def choose(b: Browser, key: str, value: str) -> None:
+    """Pick ``value`` in the filter ``key`` (an error when the select or the option is missing)."""
     b.js(f"(() => {{ const s = document.getElementById('filter-{key}'); s.value = {json.dumps(value)};"
+         f"if (s.value !== {json.dumps(value)}) throw new Error('no option ' + {json.dumps(value)});"
          "s.dispatchEvent(new Event('change')); })()")
+
+
+def report_of(run: Path) -> str:
+    """Write the run's report.html and return it."""
+    write_report(str(run))
+    return (run / "report.html").read_text()
 
 
 def shoot(b: Browser, tmp_path: Path, name: str) -> None:
@@ -187,6 +193,35 @@ def check_page(b: Browser, report: Path, tmp_path: Path, name: str) -> int:
     shoot(b, tmp_path, name)
     assert b.errors == []
     return total
+
+
+@needs_chromium
+@pytest.mark.timeout(60)
+def test_the_browser_checks_can_fail(tmp_path, browser):
+    """The checks every report test relies on catch what they look for: a thrown error and a
+    console error are collected, a filter value the page does not offer is an error."""
+    page_file = tmp_path / "broken.html"
+    page_file.write_text(page.render_page("broken", "", [page.filter_bar([{"kind": "a"}])])
+                         .replace("</body>", "<script>console.error('logged'); null.boom;</script></body>"))
+    browser.open(page_file)
+    assert any("logged" in e for e in browser.errors) and any("TypeError" in e for e in browser.errors)
+    choose(browser, "kind", "a")
+    with pytest.raises(RuntimeError, match="no option b"):
+        choose(browser, "kind", "b")
+    with pytest.raises(RuntimeError):
+        choose(browser, "other", "a")
+
+
+def test_the_reports_read_columns_the_jobs_write():
+    """A report reads the columns it names that a shard has (older runs lack some), so a column
+    renamed in a job's schema would vanish from its report silently; this keeps the names in step."""
+    from selfrevision.evaluate.suites import JUDGMENT_COLUMNS
+    from selfrevision.report import distill, evaluate, prepare
+
+    assert set(distill.COLUMNS) <= set(SHARD_SCHEMA.names)
+    assert set(prepare.DECISION_COLUMNS) <= set(DECISION_SCHEMA.names)
+    assert set(prepare.REQUEST_COLUMNS) <= set(PAIR_SCHEMA.names)
+    assert set(evaluate.JUDGMENT_COLUMNS) <= set(JUDGMENT_COLUMNS)
 
 
 # --- distill ---------------------------------------------------------------------------------
@@ -277,7 +312,8 @@ def _trace(i: int) -> str:
 def test_a_10k_row_distill_report_streams_within_a_memory_bound(tmp_path):
     """10,000 rows in 100 shards, ~4.5 KB of trace each (45 MB in all). Loading every trace as a
     string alone would take those 45 MB (parsed, several times more); the report holds one shard
-    and the bounded card sample, so its peak Python allocation must stay under 12 MB."""
+    and the bounded card sample, so its peak Python allocation (tracemalloc) and its peak Arrow
+    allocation (the shards as read, which tracemalloc does not see) must each stay under 12 MB."""
     root = tmp_path / "big"
     image = root / "scene.png"
     image.parent.mkdir(parents=True)
@@ -297,13 +333,19 @@ def test_a_10k_row_distill_report_streams_within_a_memory_bound(tmp_path):
         writer.write(pa.Table.from_pylist(rows, schema=SHARD_SCHEMA))
     write_json_atomic(root / "summary.json", {"job": "distill", "status": "ok", "input": 10_000})
     assert trace_bytes > 40e6
+    default_pool = pa.default_memory_pool()
+    arrow = pa.proxy_memory_pool(default_pool)  # counts what is allocated through it while it is the default
+    pa.set_memory_pool(arrow)
     tracemalloc.start()
     try:
         write_report(str(root), cards_per_group=20)
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
+        pa.set_memory_pool(default_pool)
     assert peak < 12e6, f"peak {peak / 1e6:.1f} MB"
+    assert 0 < arrow.max_memory() < 12e6, f"Arrow peak {arrow.max_memory() / 1e6:.1f} MB"
+    assert arrow.bytes_allocated() == 0  # nothing read through it outlives the report
     html = (root / "report.html").read_text()
     assert html.count('<div class="card"') == 3 * 20  # improved, not improved, error: 20 each
     assert "10,000 examples" in html
@@ -366,8 +408,7 @@ def make_prepare_dir(root: Path) -> Path:
 @pytest.mark.timeout(120)
 def test_prepare_report_contact_sheet_and_filters(tmp_path, browser):
     run = make_prepare_dir(tmp_path / "prepare")
-    write_report(str(run))
-    html = (run / "report.html").read_text()
+    html = report_of(run)
     assert "Put away item 1 of image 5" in html  # the requests of a kept image
     assert "filtered: blurry" in html and "keep rate by category" in html
     assert check_page(browser, run / "report.html", tmp_path, "prepare") == 7
@@ -405,8 +446,7 @@ def make_train_dir(root: Path) -> Path:
 @pytest.mark.timeout(120)
 def test_train_report_draws_both_curves_per_rate(tmp_path, browser):
     run = make_train_dir(tmp_path / "train")
-    write_report(str(run))
-    html = (run / "report.html").read_text()
+    html = report_of(run)
     assert html.count("<polyline") == 4  # loss and dev loss, two rates each
     assert "lr-3e-05: 8, 0.96" in html  # the last training loss point of the chosen rate (0.8 * 1.2)
     assert str(run / "checkpoints" / "best") in html
@@ -463,9 +503,8 @@ def test_embodied_report_and_gallery_share_the_page(tmp_path, browser):
     write_text_atomic(out / "cases.jsonl", "".join(json.dumps(r, default=str) + "\n" for r in records))
     write_json_atomic(out / "summary.json", {"job": "evaluate", "suite": "embodied", "status": "ok",
                                              "cases": len(records), "executor": "block"})
-    write_report(str(out))
-    html = (out / "report.html").read_text()
-    assert "Table 3" in html and "fixture/p0/blocks6_0/x" in html
+    html = report_of(out)
+    assert "Table 4" in html and "fixture/p0/blocks6_0/x" in html
     assert page.CSS in (out / "gallery.html").read_text()  # one style for both
     assert check_page(browser, out / "report.html", tmp_path, "embodied") == 2
     choose(browser, "verdict", "success")

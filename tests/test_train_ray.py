@@ -25,9 +25,9 @@ from safetensors.torch import load_file
 from test_train_data import COLOURS, write_distill_run
 
 from pipelines.train import run_train
-from selfrevision.config import ModelConfig
+from selfrevision.config import ModelConfig, load_config
 from selfrevision.engines import ChatRequest, SamplingParams, build_engine, image_part, user_message
-from selfrevision.runtime import REPO_ROOT, run_job
+from selfrevision.runtime import REPO_ROOT, conf_dir, run_job
 from selfrevision.train.checkpoint import read_metadata
 from selfrevision.train.config import TrainConfig
 from tests.support.jobs import run_job_process
@@ -49,6 +49,19 @@ def ray_local():
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=True)
     yield
     ray.shutdown()
+
+
+def test_the_readme_recipe_is_the_train_jobs_default(tmp_path):
+    """The defaults the README's "Fine-tuning" section states, as a bare ``python jobs/train.py input=...``
+    resolves them (``conf/train.yaml`` over the schema)."""
+    cfg = load_config(TrainConfig, conf_dir() / "train.yaml", [f"input={tmp_path}"])
+    data, optim = cfg.data, cfg.optim
+    assert (data.keep, data.prompt_format, data.dev_size, data.max_completion_tokens) == (
+        "finished", "bare_request", 100, 500)
+    assert (optim.learning_rates, optim.epochs, optim.weight_decay, optim.warmup_ratio, optim.lr_scheduler) == (
+        [1e-5, 3e-5, 5e-5], 4, 0.01, 0.1, "linear")
+    assert (optim.per_device_batch_size, optim.gradient_accumulation_steps, cfg.seed, optim.deepspeed) == (
+        4, 4, 42, "zero2")
 
 
 def job_args(tmp_path: Path, model_path: str, run_name: str, *extra: str) -> list[str]:

@@ -229,7 +229,7 @@ def test_awaited_calls_are_batched_when_the_model_is_free(engine, scene_images):
         return await asyncio.gather(*(engine.generate_async(r) for r in requests))
 
     got = asyncio.run(concurrently())
-    sizes = engine.batcher.batches[before:]
+    sizes = list(engine.batcher.batches)[before:]
     assert [g.text for g in got] == expected
     assert sum(sizes) == len(requests) and max(sizes) == engine.batch_size == 3 and len(sizes) < len(requests)
     scores = asyncio.run(engine.score_choices_async(requests[0], ["yes", "no"]))

@@ -1,4 +1,4 @@
-# The paper's block-building study (Table 3), the plans as chan0park/SelfReVision
+# The paper's block-building study (Table 4), the plans as chan0park/SelfReVision
 # src/main_blocks.py (commit 3aaadda) writes them: its block prompts (the layout first, the list of
 # items, its two worked examples) for p0, critique, revise and verify, the authors' system turn,
 # crv_reference with M=2 in early-stop mode as in conf/paper/distill.yaml, replies read as its

@@ -19,7 +19,7 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 from selfrevision.config.errors import ConfigError
-from selfrevision.config.schema import JobConfig, ModelConfig
+from selfrevision.config.schema import JobConfig, ModelConfig, setting_key
 from selfrevision.io.filesystems import is_remote, resolve_filesystem
 
 log = logging.getLogger("selfrevision")
@@ -39,12 +39,10 @@ def check_model(key: str, model: ModelConfig) -> None:
     """The model can be reached: its API key is set, its ``tiny:`` name or local folder exists."""
     if model.engine == "openai":
         env = model.openai.api_key_env
-        # The judge section spells its engine settings flat (judge.api_key_env).
-        setting = f"{key}.api_key_env" if key == "judge" else f"{key}.openai.api_key_env"
         if not os.environ.get(env) and not _is_loopback(model.openai.base_url):
             raise ConfigError(
-                f"{setting}: the openai engine at {model.openai.base_url} needs an API key "
-                f"in the environment variable {env}, which is not set (export {env}=...)")
+                f"{setting_key(key, 'openai.api_key_env')}: the openai engine at {model.openai.base_url} needs an "
+                f"API key in the environment variable {env}, which is not set (export {env}=...)")
         return
     path = model.path
     if path.startswith("tiny:"):
@@ -53,11 +51,11 @@ def check_model(key: str, model: ModelConfig) -> None:
         try:
             parse_tiny_path(path)
         except ValueError as exc:
-            raise ConfigError(f"{key}.path: {path!r}: {exc}") from None
+            raise ConfigError(f"{setting_key(key, 'path')}: {path!r}: {exc}") from None
         return
     looks_local = path.startswith(("/", "./", "../", "~")) or Path(path).expanduser().exists()
     if looks_local and not (Path(path).expanduser() / "config.json").is_file():
-        raise ConfigError(f"{key}.path: {path!r} is not a model folder (no config.json there)")
+        raise ConfigError(f"{setting_key(key, 'path')}: {path!r} is not a model folder (no config.json there)")
 
 
 def check_input(key: str, uri: str) -> None:

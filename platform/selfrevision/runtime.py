@@ -102,8 +102,8 @@ def run_job(
     args = list(sys.argv[1:] if argv is None else argv)
     if any(a in HELP_WORDS for a in args):
         return _print_help(job, schema, args)
-    show_only = _take_print_config(args)
     try:
+        show_only = _take_print_config(args)
         cfg = load_config(schema, conf_dir() / f"{job}.yaml", args)
         if show_only:
             print(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False), end="")
@@ -190,11 +190,21 @@ def _print_help(job: str, schema: type[BaseModel], args: list[str]) -> int:
 
 
 def _take_print_config(args: list[str]) -> bool:
-    """Remove ``print_config=BOOL`` from ``args`` (it is an instruction to the runner, not a config key)."""
+    """Remove ``print_config[=BOOL]`` from ``args`` (an instruction to the runner, not a config key);
+    a value that is not a boolean is a :class:`ConfigError`, as for any key."""
     found = [a for a in args if a.split("=", 1)[0].lstrip("-") == "print_config"]
     for arg in found:
         args.remove(arg)
-    return bool(found) and str(yaml.safe_load(found[-1].split("=", 1)[1] or "true")).lower() in ("true", "1")
+    if not found:
+        return False
+    text = found[-1].partition("=")[2]
+    try:
+        value = yaml.safe_load(text) if text else True
+    except yaml.YAMLError:
+        value = None
+    if value not in (True, False):  # YAML's booleans, and 1 / 0
+        raise ConfigError(f"key 'print_config': got {text!r}; expected true or false")
+    return bool(value)
 
 
 def ray_address(configured: str | None) -> str:

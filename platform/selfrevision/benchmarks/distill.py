@@ -45,7 +45,7 @@ from selfrevision.benchmarks import engines as engine_suite
 from selfrevision.benchmarks.harness import alternate, throughput_ratio
 from selfrevision.config.schema import ModelConfig
 from selfrevision.distill import LoopConfig, LoopExample, LoopResult, run_examples, run_examples_one_by_one
-from selfrevision.engines import ChatRequest, ChoiceScores, Engine, Generation, build_engine
+from selfrevision.engines import ChatRequest, DelegatingEngine, Engine, Generation, build_engine
 from selfrevision.models.tiny import resolve_model_path
 
 MODEL = "tiny:qwen2_5_vl"
@@ -95,7 +95,7 @@ def loop_config(max_tokens: int, max_active: int, **overrides: Any) -> LoopConfi
     return LoopConfig(**(settings | overrides))
 
 
-class StructuredReplies(Engine):
+class StructuredReplies(DelegatingEngine):
     """Every real reply wrapped as a one-step plan, so a random-weight model drives every stage.
 
     The plan names the prompt's real token count, so plans differ between examples and stages and
@@ -104,7 +104,7 @@ class StructuredReplies(Engine):
     """
 
     def __init__(self, engine: Engine) -> None:
-        self.engine = engine
+        super().__init__(engine)
         self.name = f"structured-{engine.name}"
 
     @staticmethod
@@ -118,12 +118,6 @@ class StructuredReplies(Engine):
 
     async def generate_async(self, request: ChatRequest) -> Generation:
         return self._wrap(await self.engine.generate_async(request))
-
-    def score_choices(self, requests: Sequence[ChatRequest], choices: Sequence[str]) -> list[ChoiceScores]:
-        return self.engine.score_choices(requests, choices)
-
-    async def score_choices_async(self, request: ChatRequest, choices: Sequence[str]) -> ChoiceScores:
-        return await self.engine.score_choices_async(request, choices)
 
 
 @contextlib.contextmanager

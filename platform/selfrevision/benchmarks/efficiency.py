@@ -34,14 +34,14 @@ from selfrevision.benchmarks import distill as workload
 from selfrevision.benchmarks.harness import alternate
 from selfrevision.config.schema import ModelConfig
 from selfrevision.distill import LoopConfig, LoopExample, run_examples
-from selfrevision.engines import ChatRequest, ChoiceScores, Engine, Generation, build_engine
+from selfrevision.engines import ChatRequest, ChoiceScores, DelegatingEngine, Engine, Generation, build_engine
 
 EXAMPLES = 16
 TARGET_SHARE = 0.90
 MAX_REQUEST_CHARS = 2000
 
 
-class TimedEngine(Engine):
+class TimedEngine(DelegatingEngine):
     """Delegates to an engine and measures the time it is busy: the union of its calls' intervals.
 
     The asynchronous runner has many calls in flight at once, so summing each call's duration would
@@ -49,8 +49,7 @@ class TimedEngine(Engine):
     """
 
     def __init__(self, engine: Engine) -> None:
-        self.engine = engine
-        self.name = engine.name
+        super().__init__(engine)
         self.seconds = 0.0
         self.calls = 0
         self._in_flight = 0
@@ -125,10 +124,10 @@ def measure(model: ModelConfig, cfg: LoopConfig, items: Sequence[LoopExample], r
     if started_ray:
         ray.init(address="local", num_cpus=1, include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
-        with tempfile.TemporaryDirectory() as shards, build_engine(model) as engine:
+        with (tempfile.TemporaryDirectory() as shards, build_engine(model) as engine,
+              build_engine(model) as worker_engine):
             loop_timer = TimedEngine(engine)
             loop_engine = workload.StructuredReplies(loop_timer)
-            worker_engine = build_engine(model)
             worker_timer = TimedEngine(worker_engine)
             worker = DistillWorker(model.model_dump(), cfg.model_dump(), shards,
                                    engine_factory=lambda _: workload.StructuredReplies(worker_timer))
@@ -154,7 +153,6 @@ def measure(model: ModelConfig, cfg: LoopConfig, items: Sequence[LoopExample], r
                     raise RuntimeError(f"efficiency benchmark: the worker failed: {errors[:3]}")
 
             alternate({"loop": loop, "worker": work}, reps)
-            worker_engine.close()
     finally:
         if started_ray:
             ray.shutdown()

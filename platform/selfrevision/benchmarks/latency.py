@@ -17,7 +17,7 @@ even a perfect scheduler leaves lanes idle because fewer than 64 examples remain
 delays depend only on the request's content (and the seed), so both contenders make the same
 calls and wait the same times for them.
 
-:class:`DelayedChatServer` and :func:`lane_report` are reused for the same measurement through
+:class:`DelayedChatServer` and :func:`lane_phases` are reused for the same measurement through
 the whole distill job; their timestamps are ``time.time()`` so another process can mark the end
 of steady state.
 """
@@ -172,6 +172,16 @@ def lane_report(intervals: Sequence[tuple[float, float]], lanes: int, start: flo
             "share_of_limit": round(calls / span / limit, 4)}
 
 
+def lane_phases(intervals: Sequence[tuple[float, float]], lanes: int, admitted: float, end: float,
+                mean_delay_s: float) -> dict[str, dict[str, float]]:
+    """:func:`lane_report` over ``steady`` (the first request until the last example was admitted),
+    ``ramp_down`` (from then until ``end``) and ``whole_run``."""
+    first_call = min(a for a, _ in intervals)
+    return {"steady": lane_report(intervals, lanes, first_call, admitted, mean_delay_s),
+            "ramp_down": lane_report(intervals, lanes, admitted, end, mean_delay_s),
+            "whole_run": lane_report(intervals, lanes, first_call, end, mean_delay_s)}
+
+
 def measure(runner, *, examples: int, lanes: int = LANES, **server: Any) -> dict[str, Any]:
     """One contender: ``runner(engine, examples, cfg)`` over ``examples`` text-only problems."""
     from selfrevision.config import ModelConfig
@@ -196,14 +206,11 @@ def measure(runner, *, examples: int, lanes: int = LANES, **server: Any) -> dict
                 totals.add(result)
             finished = time.time()
         intervals = srv.intervals
-    first_call = min(a for a, _ in intervals)
     summary = totals.as_dict()
     return {
         "examples": summary["examples"], "errors": summary["errors"], "calls": len(intervals),
         "wall_s": round(finished - started, 3),
-        "steady": lane_report(intervals, lanes, first_call, admitted[-1], srv.mean_delay_s),
-        "ramp_down": lane_report(intervals, lanes, admitted[-1], finished, srv.mean_delay_s),
-        "whole_run": lane_report(intervals, lanes, first_call, finished, srv.mean_delay_s),
+        **lane_phases(intervals, lanes, admitted[-1], finished, srv.mean_delay_s),
     }
 
 

@@ -27,11 +27,11 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from selfrevision.benchmarks.latency import CAP_S, LANES, MEDIAN_S, SIGMA, DelayedChatServer, lane_report
+from selfrevision.benchmarks.latency import CAP_S, LANES, MEDIAN_S, SIGMA, DelayedChatServer, lane_phases
 from selfrevision.config.loader import load_config
 from selfrevision.config.schema import ModelConfig
 from selfrevision.engines import build_engine
-from selfrevision.engines.base import ChatRequest, ChoiceScores, Engine, Generation
+from selfrevision.engines.base import ChatRequest, DelegatingEngine, Engine, Generation, texts_in
 from selfrevision.prompts import get_prompt
 from selfrevision.runtime import RunContext, conf_dir
 
@@ -40,19 +40,18 @@ CONTENDERS = {"job": [], "one_batch": ["examples_per_batch=16", "models.0.max_co
 TARGET_BUSY = 0.85
 
 
-class AdmissionLog(Engine):
+class AdmissionLog(DelegatingEngine):
     """The job's real engine, noting in ``path`` when each example's first call (its initial plan)
     went out: that is when the replica's scheduler admitted it. Built in the replica's actor by
     :func:`logged_engine`; the driver reads the file afterwards."""
 
     def __init__(self, engine: Engine, path: str) -> None:
-        self.engine, self.path, self.name = engine, path, engine.name
+        super().__init__(engine)
+        self.path = path
         self.opening = get_prompt("initial_plan").text[:80]
 
     def _note(self, request: ChatRequest) -> None:
-        texts = [p.get("text", "") for m in request.messages if isinstance(m["content"], list)
-                 for p in m["content"] if p.get("type") == "text"]
-        if any(t.startswith(self.opening) for t in texts):
+        if any(t.startswith(self.opening) for t in texts_in(request.messages)):
             with open(self.path, "a") as handle:
                 handle.write(f"{time.time()}\n")
 
@@ -60,19 +59,10 @@ class AdmissionLog(Engine):
         self._note(request)
         return await self.engine.generate_async(request)
 
-    async def score_choices_async(self, request: ChatRequest, choices: Sequence[str]) -> ChoiceScores:
-        return await self.engine.score_choices_async(request, choices)
-
     def generate(self, requests: Sequence[ChatRequest]) -> list[Generation]:
         for request in requests:
             self._note(request)
         return self.engine.generate(requests)
-
-    def score_choices(self, requests: Sequence[ChatRequest], choices: Sequence[str]) -> list[ChoiceScores]:
-        return self.engine.score_choices(requests, choices)
-
-    def close(self) -> None:
-        self.engine.close()
 
 
 def logged_engine(path: str, model: ModelConfig) -> Engine:
@@ -122,14 +112,11 @@ def measure_job(pairs: Path, work: Path, name: str, overrides: list[str]) -> dic
         intervals, mean_delay = server.intervals, server.mean_delay_s
     admitted = max(float(line) for line in admissions.read_text().split())
     model = summary["models"]["teacher"]
-    first_call = min(a for a, _ in intervals)
     last_reply = max(b for _, b in intervals)
     return {
         "overrides": overrides, "examples": model["done"], "errors": model["errors"], "calls": len(intervals),
         "wall_s": round(finished - started, 3),
-        "steady": lane_report(intervals, LANES, first_call, admitted, mean_delay),
-        "ramp_down": lane_report(intervals, LANES, admitted, last_reply, mean_delay),
-        "whole_run": lane_report(intervals, LANES, first_call, last_reply, mean_delay),
+        **lane_phases(intervals, LANES, admitted, last_reply, mean_delay),
     }
 
 

@@ -35,7 +35,7 @@ import pyarrow.parquet as pq
 from selfrevision.benchmarks.prepare import FILTER_KEEP, GOALS, MemorySampler, write_dataset
 from selfrevision.config.loader import load_config
 from selfrevision.config.schema import ModelConfig
-from selfrevision.engines.base import ChatRequest, ChoiceScores, Engine, EngineError, Generation
+from selfrevision.engines.base import ChatRequest, ChoiceScores, Engine, EngineError, Generation, texts_in
 from selfrevision.runtime import RunContext, conf_dir
 
 DISTILL_SIZES = (16_000, 160_000)
@@ -53,8 +53,7 @@ class InstantEngine(Engine):
 
     @staticmethod
     def reply(request: ChatRequest) -> Generation:
-        text = " ".join(p["text"] for m in request.messages if isinstance(m["content"], list)
-                        for p in m["content"] if p.get("type") == "text")
+        text = " ".join(texts_in(request.messages))
         if text.startswith("You are evaluating an image"):
             answer = FILTER_KEEP
         elif "User_Input1" in text:

@@ -33,7 +33,7 @@ import psutil
 
 from selfrevision.config.loader import load_config
 from selfrevision.config.schema import ModelConfig
-from selfrevision.engines.base import ChatRequest, ChoiceScores, Engine, EngineError, Generation
+from selfrevision.engines.base import ChatRequest, ChoiceScores, Engine, EngineError, Generation, texts_in
 from selfrevision.prepare.config import PrepareConfig
 from selfrevision.runtime import RunContext, conf_dir
 
@@ -69,9 +69,7 @@ class CannedEngine(Engine):
     def generate(self, requests: Sequence[ChatRequest]) -> list[Generation]:
         out = []
         for request in requests:
-            text = " ".join(
-                p["text"] for m in request.messages for p in m["content"] if p.get("type") == "text"
-            )
+            text = " ".join(texts_in(request.messages))
             reply = FILTER_KEEP if text.startswith("You are evaluating an image") else GOALS
             out.append(Generation(reply, len(text.split()), len(reply.split())))
         return out

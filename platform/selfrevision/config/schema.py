@@ -147,6 +147,25 @@ class ModelConfig(StrictModel):
         return self
 
 
+class ModelKey(str):
+    """A model's key in ``models_in_use()`` that also names its settings' keys: a section that
+    spells a model's settings its own way (the judge: ``judge.model``, ``judge.api_key_env``)
+    maps :class:`ModelConfig` settings to its own names in ``aliases``."""
+
+    aliases: dict[str, str]
+
+    def __new__(cls, key: str, aliases: dict[str, str] | None = None) -> ModelKey:
+        self = super().__new__(cls, key)
+        self.aliases = aliases or {}
+        return self
+
+
+def setting_key(key: str, setting: str) -> str:
+    """The config key of one setting (a :class:`ModelConfig` path such as ``openai.api_key_env``)
+    of the model at ``key``: ``models.0.openai.api_key_env``, ``judge.api_key_env``."""
+    return f"{key}.{key.aliases.get(setting, setting) if isinstance(key, ModelKey) else setting}"
+
+
 class WandbConfig(StrictModel):
     """Weights & Biases tracking; ``online`` needs WANDB_API_KEY in the environment."""
 

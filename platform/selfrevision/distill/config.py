@@ -14,7 +14,7 @@ from pydantic import Field, SerializationInfo, field_serializer, model_validator
 
 from selfrevision.config.loader import DECLARED_DEFAULTS
 from selfrevision.config.schema import StrictModel
-from selfrevision.prompts import PromptTemplate, get_prompt, system_prompt_text
+from selfrevision.prompts import PromptTemplate, SystemPrompt, get_prompt
 
 Strategy = Literal["crv", "crv_reference", "cr", "rv", "r", "p0", "p0_fewshot", "best_of_n"]
 
@@ -25,6 +25,8 @@ PAPER_REVISIONS_PER_ROUND = 2
 # Tries of an unparseable p0 after the first when the config leaves it open: the published code
 # (which ``parsing: reference`` reads like) makes up to 5 tries, the tolerant reader 1.
 DEFAULT_P0_RETRIES = {"reference": 4, "tolerant": 0}
+# Knobs only ``crv_reference`` reads, with the values every other strategy requires.
+CRV_REFERENCE_ONLY = {"early_stop": False, "new_p0": False, "min_rounds": 1}
 
 
 class VerifyConfig(StrictModel):
@@ -93,7 +95,7 @@ class LoopConfig(StrictModel):
     # the published code's robot-planner prompt). ``null`` keeps the model's own default:
     # Qwen2.5-VL's chat template then adds "You are a helpful assistant.", Gemma 3's none (a
     # system turn given to Gemma 3 is folded into its first user turn by its chat template).
-    system_prompt: str | None = None
+    system_prompt: SystemPrompt = None
     # How replies are read. tolerant: plans also from numbered lists, pipes or an unclosed tag,
     # "yes" anywhere as the verdict's first yes/no word. reference: exactly as the published code
     # (selfrevision.prompts.parsing.parse_*_reference): JSON or the greedy <plan> span only,
@@ -117,12 +119,8 @@ class LoopConfig(StrictModel):
             object.__setattr__(self, "revisions_per_round", default)
         if self.p0_retries is None:
             object.__setattr__(self, "p0_retries", DEFAULT_P0_RETRIES[self.parsing])
-        try:
-            system_prompt_text(self.system_prompt)
-        except ValueError as exc:
-            raise ValueError(f"system_prompt: {exc}") from None
         if self.strategy != "crv_reference":
-            for key, default in (("early_stop", False), ("new_p0", False), ("min_rounds", 1)):
+            for key, default in CRV_REFERENCE_ONLY.items():
                 if getattr(self, key) != default:
                     raise ValueError(
                         f"{key} only applies to strategy 'crv_reference' (got {self.strategy!r})")

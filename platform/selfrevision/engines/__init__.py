@@ -7,6 +7,7 @@ names; the loop, the judge and the data pipeline only ever talk to :class:`Engin
 from selfrevision.engines.base import (
     ChatRequest,
     ChoiceScores,
+    DelegatingEngine,
     Engine,
     EngineError,
     Generation,
@@ -21,6 +22,7 @@ from selfrevision.engines.registry import build_engine
 __all__ = [
     "ChatRequest",
     "ChoiceScores",
+    "DelegatingEngine",
     "Engine",
     "EngineError",
     "Generation",

@@ -115,14 +115,23 @@ def user_message(*parts: dict[str, Any] | str) -> dict[str, Any]:
     return {"role": "user", "content": content}
 
 
-def images_in(messages: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The image parts of a conversation, in order."""
+def _parts(messages: Sequence[dict[str, Any]], kind: str) -> list[dict[str, Any]]:
     found = []
     for message in messages:
         content = message.get("content")
         if isinstance(content, list):
-            found.extend(p for p in content if p.get("type") == "image")
+            found.extend(p for p in content if p.get("type") == kind)
     return found
+
+
+def images_in(messages: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The image parts of a conversation, in order."""
+    return _parts(messages, "image")
+
+
+def texts_in(messages: Sequence[dict[str, Any]]) -> list[str]:
+    """The texts of a conversation's text parts, in order (a plain-string content is not a part)."""
+    return [p["text"] for p in _parts(messages, "text")]
 
 
 class EngineLoop:
@@ -201,3 +210,31 @@ class Engine(ABC):
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class DelegatingEngine(Engine):
+    """An engine that hands every call, batched and awaited, to ``engine``; a wrapper (a benchmark's
+    timer, a test's reply rewriter) overrides only what it changes.
+
+    Forwarding the awaited calls matters: the base class's default would run the batched call in a
+    worker thread and so bypass the wrapped engine's own batching of concurrent awaits.
+    """
+
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+        self.name = engine.name
+
+    def generate(self, requests: Sequence[ChatRequest]) -> list[Generation]:
+        return self.engine.generate(requests)
+
+    async def generate_async(self, request: ChatRequest) -> Generation:
+        return await self.engine.generate_async(request)
+
+    def score_choices(self, requests: Sequence[ChatRequest], choices: Sequence[str]) -> list[ChoiceScores]:
+        return self.engine.score_choices(requests, choices)
+
+    async def score_choices_async(self, request: ChatRequest, choices: Sequence[str]) -> ChoiceScores:
+        return await self.engine.score_choices_async(request, choices)
+
+    def close(self) -> None:
+        self.engine.close()

@@ -10,6 +10,7 @@ free moment, in arrival order. It lives on the engine's :class:`~selfrevision.en
 from __future__ import annotations
 
 import asyncio
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
@@ -35,7 +36,8 @@ class DynamicBatcher:
         self._run_generate, self._run_score = run_generate, run_score
         self._waiting: list[_Waiting] = []
         self._worker: asyncio.Task | None = None
-        self.batches: list[int] = []  # the size of every batch run, for tests and benchmarks
+        # The sizes of the latest batches run (tests, benchmarks); bounded, as a replica runs for days.
+        self.batches: deque[int] = deque(maxlen=1024)
 
     async def generate(self, request: ChatRequest) -> Generation:
         return await self._loop.run(self._submit(("generate", replace(request.sampling, seed=None)), request))

@@ -11,7 +11,7 @@ for a column of the dataset's own distill shards (``qwen-3b:final_plan@crv``, ``
 
 from __future__ import annotations
 
-from typing import Annotated, Literal, get_args
+from typing import Annotated, ClassVar, Literal, get_args
 
 from pydantic import Field, model_validator
 
@@ -20,12 +20,13 @@ from selfrevision.config.schema import (
     EngineSettings,
     JobConfig,
     ModelConfig,
+    ModelKey,
     OpenAISettings,
     StrictModel,
     VLLMSettings,
 )
 from selfrevision.distill.config import LoopConfig, LoopPrompts, Strategy
-from selfrevision.prompts import get_prompt, system_prompt_text
+from selfrevision.prompts import SystemPrompt, get_prompt
 from selfrevision.sim.config import EmbodiedConfig
 
 
@@ -78,6 +79,9 @@ class JudgeConfig(StrictModel):
                              f"a {self.engine} judge needs a number")
         return self
 
+    # The keys of :meth:`engine_config`'s settings that preflight names (``judge.model``, not ``judge.path``).
+    MODEL_SETTINGS: ClassVar[dict[str, str]] = {"path": "model", "openai.api_key_env": "api_key_env"}
+
     @property
     def judge_id(self) -> str:
         return self.name or self.model
@@ -121,18 +125,10 @@ class GenerateSource(StrictModel):
     model: ModelConfig
     prompt: str = "initial_plan"
     # A system@<version> template (system@authors-v1: the published robot-planner turn) or null.
-    system_prompt: str | None = None
+    system_prompt: SystemPrompt = None
     temperature: float = Field(0.0, ge=0)
     max_tokens: int = Field(500, ge=16)
     label: str | None = None
-
-    @model_validator(mode="after")
-    def _check(self) -> GenerateSource:
-        try:
-            system_prompt_text(self.system_prompt)
-        except ValueError as exc:
-            raise ValueError(f"system_prompt: {exc}") from None
-        return self
 
 
 class CheckpointSource(StrictModel):
@@ -329,7 +325,7 @@ class EvaluateConfig(JobConfig):
             return used + ([("traces.rater", t.rater)] if t.rater else [])
         generating = [(f"sources.{name}.model", s.model) for name, s in self.sources.items()
                       if isinstance(s, GenerateSource | CheckpointSource)]
-        return [("judge", self.judge.engine_config()), *generating]
+        return [(ModelKey("judge", JudgeConfig.MODEL_SETTINGS), self.judge.engine_config()), *generating]
 
     def inputs_in_use(self) -> list[tuple[str, str]]:
         if self.suite == "agreement":

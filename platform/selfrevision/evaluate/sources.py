@@ -41,6 +41,7 @@ import pyarrow.fs as pafs
 from PIL import Image
 
 from selfrevision.config.errors import ConfigError
+from selfrevision.config.schema import ModelConfig
 from selfrevision.data.demo import demo_dataset_dir
 from selfrevision.data.images import ImageError, decode_image, read_image_bytes
 from selfrevision.data.pairs import example_id, read_pairs_csv, read_pairs_folder
@@ -342,6 +343,14 @@ def _read_checkpoint_meta(path: str) -> tuple[dict[str, Any], str]:
     return meta, stamp
 
 
+def model_identity(model: ModelConfig) -> dict[str, Any]:
+    """What names a model in a cache key: its path and engine (and the server an openai one asks)."""
+    identity = {"model": model.path, "engine": model.engine}
+    if model.engine == "openai":
+        identity["base_url"] = model.openai.base_url
+    return identity
+
+
 def generated_plans(
     source: GenerateSource | CheckpointSource,
     name: str,
@@ -363,14 +372,7 @@ def generated_plans(
             system_prompt_text(source.system_prompt),
             source.temperature,
         )
-        identity = {
-            "model": model.path,
-            "engine": model.engine,
-            "prompt": instruction.id,
-            "system": system_prompt,
-        }
-        if model.engine == "openai":
-            identity["base_url"] = model.openai.base_url
+        identity = {**model_identity(model), "prompt": instruction.id, "system": system_prompt}
     sampling = SamplingParams(
         temperature=temperature, max_tokens=source.max_tokens, seed=None if temperature == 0 else 0
     )

@@ -50,13 +50,20 @@ from PIL import Image
 from selfrevision.config.errors import ConfigError
 from selfrevision.config.schema import ModelConfig
 from selfrevision.distill import LoopExample, run_examples
-from selfrevision.distill.config import Strategy
+from selfrevision.distill.config import CRV_REFERENCE_ONLY, Strategy
 from selfrevision.engines import Engine, SamplingParams, build_engine
 from selfrevision.evaluate.agreement import brennan_prediger, cohen_kappa, observed_agreement
 from selfrevision.evaluate.cache import RecordCache, cache_key
 from selfrevision.evaluate.calls import Answer, Asker, Query
 from selfrevision.evaluate.config import EvaluateConfig, TracesLoopConfig, TracesSuiteConfig
-from selfrevision.evaluate.sources import STRATEGY_LABELS, EvalSet, ImageStore, PlanSet, load_evalset
+from selfrevision.evaluate.sources import (
+    STRATEGY_LABELS,
+    EvalSet,
+    ImageStore,
+    PlanSet,
+    load_evalset,
+    model_identity,
+)
 from selfrevision.evaluate.suites import PlanResolver, _track, dataset_configs
 from selfrevision.io import write_bytes_atomic, write_json_atomic, write_text_atomic
 from selfrevision.prompts import get_prompt
@@ -68,8 +75,6 @@ from selfrevision.sim.traces import TraceParseError, draw_path, parse_path
 log = logging.getLogger(__name__)
 
 STRATEGIES = frozenset(get_args(Strategy))
-# Knobs of the shared loop section that only crv_reference reads (LoopConfig rejects them elsewhere).
-_CRV_REFERENCE_ONLY = ("early_stop", "new_p0", "min_rounds")
 SHEET_COLUMNS = ["item_id", "method", "step", "rating", "label", "scene", "request", "text", "status", "image"]
 # What a rating cell may say: 1 / 0 and their spellings; n/a leaves the step out of the share.
 RATING_VALUES: dict[str, int | None] = {
@@ -98,18 +103,11 @@ class StepRecord:
     rater_reply: str = ""
 
 
-def _model_identity(model: ModelConfig) -> dict[str, Any]:
-    identity = {"model": model.path, "engine": model.engine}
-    if model.engine == "openai":
-        identity["base_url"] = model.openai.base_url
-    return identity
-
-
 def method_loop(loop: TracesLoopConfig, method: str) -> TracesLoopConfig:
     """The shared loop section for one strategy, validated for it (so its own defaults apply)."""
     values = loop.model_dump(exclude_unset=True)
     if method != "crv_reference":
-        for key in _CRV_REFERENCE_ONLY:
+        for key in CRV_REFERENCE_ONLY:  # the shared section's crv_reference knobs
             values.pop(key, None)
     return TracesLoopConfig.model_validate({**values, "strategy": method})
 
@@ -136,14 +134,14 @@ def loop_plans(suite: TracesSuiteConfig, method: str, evalset: EvalSet, cache: R
                planner: _LazyEngine) -> PlanSet:
     """The planner's final plan for every scene with strategy ``method`` (cached per example)."""
     loop = method_loop(suite.loop, method)
-    identity = {**_model_identity(suite.planner), "loop": loop.model_dump(mode="json")}
+    identity = {**model_identity(suite.planner), "loop": loop.model_dump(mode="json")}
     keys = {k: cache_key(kind="trace_plan", example=k, **identity) for k in evalset.examples}
-    plans, calls, todo = {}, {}, []
+    plans, extra, todo = {}, {}, []
     for key, example in evalset.examples.items():
         record = cache.get(keys[key])
         if record is not None:
             answer = Answer.from_record(record)
-            plans[key], calls[key] = answer.values["plan"], answer.values["calls"]
+            plans[key], extra[key] = answer.values["plan"], answer.values["extra_calls"]
         else:
             image = evalset.images.load(example.image_id) if example.image_id else None
             todo.append(LoopExample(key, image, example.request))
@@ -154,11 +152,10 @@ def loop_plans(suite: TracesSuiteConfig, method: str, evalset: EvalSet, cache: R
                 errors += 1
                 log.warning("method %s: no plan for %s (%s)", method, result.example_id, result.error)
                 continue
-            plans[result.example_id], calls[result.example_id] = result.final_plan, result.n_calls
-            values = {"plan": result.final_plan, "calls": result.n_calls}
+            plans[result.example_id], extra[result.example_id] = result.final_plan, float(result.extra_calls)
+            values = {"plan": result.final_plan, "extra_calls": result.extra_calls}
             fresh.append(Answer(keys[result.example_id], values, True, result.n_calls, result.final_plan).record())
         cache.put_many(fresh)
-    extra = {k: float(n) - 1.0 for k, n in calls.items()}
     return PlanSet(STRATEGY_LABELS.get(method, method), suite.planner.name or "planner", plans, extra, errors)
 
 
@@ -236,7 +233,7 @@ def predict_paths(suite: TracesSuiteConfig, steps: list[StepRecord], images: Ima
                   out: Path) -> int:
     """Ask the path model for every step's path and draw each one read; returns the calls made."""
     prompt = get_prompt(suite.path_prompt)
-    identity = {**_model_identity(suite.path_model), "prompt": prompt.id, "max_tokens": suite.path_max_tokens,
+    identity = {**model_identity(suite.path_model), "prompt": prompt.id, "max_tokens": suite.path_max_tokens,
                 "temperature": suite.path_temperature}
     queries = [Query(cache_key(kind="path", image=s.image_id, step=s.text, **identity), prompt.render(quest=s.text),
                      s.image_id or None) for s in steps]
@@ -275,7 +272,7 @@ def rate_paths(suite: TracesSuiteConfig, steps: list[StepRecord], images: ImageS
     assert suite.rater is not None
     prompt = get_prompt(suite.rater_prompt)
     drawn = [s for s in steps if s.status == "ok"]
-    identity = {**_model_identity(suite.rater), "prompt": prompt.id, "max_tokens": suite.rater_max_tokens}
+    identity = {**model_identity(suite.rater), "prompt": prompt.id, "max_tokens": suite.rater_max_tokens}
     queries = []
     for step in drawn:
         image_id = images.identify(str(out / step.image), None)
@@ -526,7 +523,7 @@ def run_traces_suite(cfg: EvaluateConfig, ctx: RunContext) -> dict[str, Any]:
         "skipped": dict(evalset.skipped),
         "methods": {
             m: {"label": p.label, "plans": len(p.plans), "plan_errors": p.errors,
-                # +#Inf: calls per plan beyond the one that wrote p0, where known
+                # +#Inf: calls per plan beyond the base plan (LoopResult.extra_calls), where known
                 "extra_calls": round(sum(p.extra_calls.values()) / len(p.extra_calls), 2) if p.extra_calls else None,
                 "steps": count(m, lambda s: True), "paths": count(m, lambda s: s.status == "ok"),
                 "no_path": count(m, lambda s: s.status == "no_path"),

@@ -8,7 +8,9 @@ S3 requests that fail transiently (503 SlowDown, 500, throttling, dropped connec
 by the AWS SDK inside pyarrow with exponential backoff. pyarrow allows 3 attempts, which a store
 shedding load (one request in ten refused, say) exhausts within a few hundred requests, and a run
 makes that many; every S3 file system made here allows ``AWS_MAX_ATTEMPTS`` attempts (the AWS
-SDKs' own variable; default :data:`S3_MAX_ATTEMPTS`).
+SDKs' own variable; default :data:`S3_MAX_ATTEMPTS`). pyarrow drops the retry strategy when it
+pickles a file system, so a process that needs it resolves its own (as the shard writers do);
+Ray Data's parquet reads resolve theirs with pyarrow's default.
 """
 
 from __future__ import annotations

@@ -9,13 +9,14 @@ from selfrevision.prompts.parsing import (
     parse_verify,
     plan_steps,
 )
-from selfrevision.prompts.templates import PROMPTS, PromptTemplate, get_prompt, system_prompt_text
+from selfrevision.prompts.templates import PROMPTS, PromptTemplate, SystemPrompt, get_prompt, system_prompt_text
 
 __all__ = [
     "PARSERS",
     "PROMPTS",
     "ParseResult",
     "PromptTemplate",
+    "SystemPrompt",
     "get_prompt",
     "system_prompt_text",
     "parse_critique",

@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import string
 from dataclasses import dataclass
+from typing import Annotated
+
+from pydantic import AfterValidator
 
 from selfrevision.config.errors import ConfigError
 
@@ -583,6 +586,28 @@ JUDGE_PAIRWISE_AUTHORS = PromptTemplate('judge_pairwise', 'authors-v1', (
     "{plan_b}\n"
 ))
 
+# Source: main_blocks.py: the two worked examples its first, self-criticism and self-revision
+# prompts each repeat verbatim (spliced into the three templates below).
+_BLOCKS_EXAMPLES = (
+    "Goal: Create a Y with the blocks provided\n"
+    "Items: red block, yellow block, brown block, purple block, green block\n"
+    "Plan: <plan>1. Move the red block to (.4,.1)\n"
+    "2. Move the yellow block to (.4,.3)\n"
+    "3. Move the green block to (.2,.5)\n"
+    "4. Move the brown block to (.6,.5)</plan>\n"
+    "\n"
+    "Goal: Create a circle with the blocks provided\n"
+    "Items: pink block, gray block, black block, red block, green block, brown block, blue block, and yellow block.\n"
+    "Plan: <plan>1. Move the red block to (.5,.95)\n"
+    "2. Move the yellow block to (.75,.85)\n"
+    "3. Move the green block to (.9,.5)\n"
+    "4. Move the brown block to (.75,.15)\n"
+    "5. Move the gray block to (.5, .05)\n"
+    "6. Move the blue block to (.25, .15)\n"
+    "7. Move the pink block to (.1, .5)\n"
+    "8. Move the black block to (.25, .85)</plan>\n"
+)
+
 # Source: main_blocks.py, first_prompt.
 INITIAL_PLAN_BLOCKS = PromptTemplate('initial_plan', 'authors-blocks-v1', (
     "\n"
@@ -606,23 +631,7 @@ INITIAL_PLAN_BLOCKS = PromptTemplate('initial_plan', 'authors-blocks-v1', (
     "Do not include any other text, formatting, or markdown, and the plan has to be a list of numbered steps.\n"
     "\n"
     "Examples:\n"
-    "Goal: Create a Y with the blocks provided\n"
-    "Items: red block, yellow block, brown block, purple block, green block\n"
-    "Plan: <plan>1. Move the red block to (.4,.1)\n"
-    "2. Move the yellow block to (.4,.3)\n"
-    "3. Move the green block to (.2,.5)\n"
-    "4. Move the brown block to (.6,.5)</plan>\n"
-    "\n"
-    "Goal: Create a circle with the blocks provided\n"
-    "Items: pink block, gray block, black block, red block, green block, brown block, blue block, and yellow block.\n"
-    "Plan: <plan>1. Move the red block to (.5,.95)\n"
-    "2. Move the yellow block to (.75,.85)\n"
-    "3. Move the green block to (.9,.5)\n"
-    "4. Move the brown block to (.75,.15)\n"
-    "5. Move the gray block to (.5, .05)\n"
-    "6. Move the blue block to (.25, .15)\n"
-    "7. Move the pink block to (.1, .5)\n"
-    "8. Move the black block to (.25, .85)</plan>\n"
+    + _BLOCKS_EXAMPLES +
     "\n"
     "Goal: {user_input}\n"
     "Items: {items}\n"
@@ -643,23 +652,7 @@ CRITIQUE_BLOCKS = PromptTemplate('critique', 'authors-blocks-v1', (
     "7. Valid action format: Move [object] to [coordinates] (e.g., \"Move the green block to [0.5, 0.4]\")\n"
     "\n"
     "Examples of Good Plans:\n"
-    "Goal: Create a Y with the blocks provided\n"
-    "Items: red block, yellow block, brown block, purple block, green block\n"
-    "Plan: <plan>1. Move the red block to (.4,.1)\n"
-    "2. Move the yellow block to (.4,.3)\n"
-    "3. Move the green block to (.2,.5)\n"
-    "4. Move the brown block to (.6,.5)</plan>\n"
-    "\n"
-    "Goal: Create a circle with the blocks provided\n"
-    "Items: pink block, gray block, black block, red block, green block, brown block, blue block, and yellow block.\n"
-    "Plan: <plan>1. Move the red block to (.5,.95)\n"
-    "2. Move the yellow block to (.75,.85)\n"
-    "3. Move the green block to (.9,.5)\n"
-    "4. Move the brown block to (.75,.15)\n"
-    "5. Move the gray block to (.5, .05)\n"
-    "6. Move the blue block to (.25, .15)\n"
-    "7. Move the pink block to (.1, .5)\n"
-    "8. Move the black block to (.25, .85)</plan>\n"
+    + _BLOCKS_EXAMPLES +
     "\n"
     "Output a clean, single-level numbered list of feedback enclosed between <critic> and </critic>. Each item should describe one clear issue or suggestion for meaningful improvement.\n"
     "\n"
@@ -682,23 +675,7 @@ REVISE_BLOCKS = PromptTemplate('revise', 'authors-blocks-v1', (
     "7. Valid action format: Move [object] to [coordinates] (e.g., \"Move the green block to [0.5, 0.4]\")\n"
     "\n"
     "Examples of Good Plans:\n"
-    "Goal: Create a Y with the blocks provided\n"
-    "Items: red block, yellow block, brown block, purple block, green block\n"
-    "Plan: <plan>1. Move the red block to (.4,.1)\n"
-    "2. Move the yellow block to (.4,.3)\n"
-    "3. Move the green block to (.2,.5)\n"
-    "4. Move the brown block to (.6,.5)</plan>\n"
-    "\n"
-    "Goal: Create a circle with the blocks provided\n"
-    "Items: pink block, gray block, black block, red block, green block, brown block, blue block, and yellow block.\n"
-    "Plan: <plan>1. Move the red block to (.5,.95)\n"
-    "2. Move the yellow block to (.75,.85)\n"
-    "3. Move the green block to (.9,.5)\n"
-    "4. Move the brown block to (.75,.15)\n"
-    "5. Move the gray block to (.5, .05)\n"
-    "6. Move the blue block to (.25, .15)\n"
-    "7. Move the pink block to (.1, .5)\n"
-    "8. Move the black block to (.25, .85)</plan>\n"
+    + _BLOCKS_EXAMPLES +
     "\n"
     "Output a clean, single-level numbered list of steps enclosed between <plan> and </plan>.\n"
     "\n"
@@ -819,3 +796,12 @@ def system_prompt_text(ref: str | None) -> str | None:
     if template.name != "system":
         raise ConfigError(f"{template.id} is a {template.name!r} prompt, not a system prompt (e.g. system@authors-v1)")
     return template.text
+
+
+def _check_system_prompt(ref: str | None) -> str | None:
+    system_prompt_text(ref)
+    return ref
+
+
+# A config key naming a ``system@<version>`` template (or null / "" for none), checked on load.
+SystemPrompt = Annotated[str | None, AfterValidator(_check_system_prompt)]

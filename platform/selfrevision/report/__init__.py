@@ -15,6 +15,7 @@ from collections.abc import Callable
 from typing import Any
 
 from selfrevision.io import write_text_atomic
+from selfrevision.io.filesystems import join_uri
 from selfrevision.report.rundir import RunDir
 
 KINDS = ("distill", "prepare", "train", "evaluate", "embodied")
@@ -66,6 +67,6 @@ def render_report(location: str, **options: Any) -> str:
 def write_report(location: str, **options: Any) -> str:
     """Write ``<location>/report.html``; returns its path or URI."""
     html = render_report(location, **options)
-    target = RunDir(location).uri("report.html")
+    target = join_uri(location, "report.html")
     write_text_atomic(target, html)
     return target

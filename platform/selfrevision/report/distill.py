@@ -22,15 +22,16 @@ from typing import Any
 
 import pyarrow.parquet as pq
 
+from selfrevision.distill.trace import BASE_STAGES
 from selfrevision.io import list_shards
 from selfrevision.report import page
 from selfrevision.report.rundir import RunDir
 
 # Flags of an attempt that produced no revision (see selfrevision.distill.session.Session.revise).
 FAILED_ATTEMPT_FLAGS = {"empty_critique", "empty_revision", "unparsed_revision"}
-COLUMNS = ["example_id", "model", "strategy", "image_path", "image_bytes", "request", "p0", "final_plan",
-           "improved", "rounds", "n_calls", "prompt_tokens", "completion_tokens", "wall_time_s", "engine_time_s",
-           "trace", "error"]
+# The columns of the distill job's shards (pipelines.distill.SHARD_SCHEMA) a card or a chart uses.
+COLUMNS = ["example_id", "model", "image_path", "image_bytes", "request", "p0", "final_plan", "improved", "rounds",
+           "n_calls", "wall_time_s", "engine_time_s", "trace", "error"]
 
 
 def _reason(error: str | None) -> str:
@@ -41,6 +42,10 @@ def _reason(error: str | None) -> str:
 
 def _outcome(row: dict[str, Any]) -> str:
     return "error" if row["error"] else "improved" if row["improved"] else "not-improved"
+
+
+def _filters(row: dict[str, Any]) -> dict[str, str]:
+    return {"model": page.slug(row["model"]), "outcome": _outcome(row), "reason": _reason(row["error"])}
 
 
 @dataclass
@@ -90,7 +95,7 @@ def _attempt_groups(steps: list[dict[str, Any]]) -> list[tuple[str, list[dict[st
     """The trace after p0, one group per (round, attempt); calls outside an attempt stand alone."""
     groups: list[tuple[Any, list[dict[str, Any]]]] = []
     for step in steps:
-        if step.get("stage") == "initial_plan" and not step.get("round"):
+        if step.get("stage") in BASE_STAGES and not step.get("round"):
             continue  # p0: shown on its own
         key = (step.get("round"), step.get("attempt")) if step.get("attempt") is not None else None
         if key is not None and groups and groups[-1][0] == key:
@@ -139,7 +144,7 @@ def _sampled(row: dict[str, Any], steps: list[dict[str, Any]]) -> tuple[dict[str
 
 
 def distill_card(row: dict[str, Any], steps: list[dict[str, Any]]) -> str:
-    outcome, reason = _outcome(row), _reason(row["error"])
+    outcome = _outcome(row)
     thumb = row.get("thumbnail") or page.thumbnail(path=row.get("image_path"))
     badges = page.badge(outcome, {"improved": "ok", "error": "bad"}.get(outcome, "")) + page.badge(
         f"{row['n_calls']} calls · {row['rounds']} round{'' if row['rounds'] == 1 else 's'}")
@@ -154,8 +159,7 @@ def distill_card(row: dict[str, Any], steps: list[dict[str, Any]]) -> str:
     if row["final_plan"] is not None:
         body.append(f"<details open><summary>final plan (word diff against p0)</summary>"
                     f"{page.word_diff(row['p0'], row['final_plan'])}</details>")
-    return page.card(f"{row['model']} · {row['example_id']}", "".join(body),
-                     {"model": page.slug(row["model"]), "outcome": outcome, "reason": reason})
+    return page.card(f"{row['model']} · {row['example_id']}", "".join(body), _filters(row))
 
 
 def _throughput(times: list[tuple[float, int]]) -> list[tuple[float, float]]:
@@ -207,8 +211,9 @@ def build(run: RunDir, summary: dict[str, Any], cards_per_group: int = page.DEFA
         shards = list_shards(run.uri(name, "shards"))
         infos = run.fs.get_file_info(shards) if shards else []
         for path, info in zip(shards, infos, strict=True):
-            present = set(pq.read_schema(path, filesystem=run.fs).names)
-            table = pq.read_table(path, filesystem=run.fs, columns=[c for c in COLUMNS if c in present])
+            with pq.ParquetFile(path, filesystem=run.fs) as shard:  # one footer read: schema and columns
+                # a shard of a run from before a column existed (e.g. image_bytes) is read without it
+                table = shard.read(columns=[c for c in COLUMNS if c in shard.schema_arrow.names])
             stats.shard_times.append((info.mtime.timestamp() if info.mtime else 0.0, table.num_rows))
             for row in table.to_pylist():
                 steps = json.loads(row["trace"] or "[]")
@@ -217,16 +222,12 @@ def build(run: RunDir, summary: dict[str, Any], cards_per_group: int = page.DEFA
                              lambda row=row, steps=steps: _sampled(row, steps))
             del table
         sections.append(_model_sections(name, stats, models.get(name) or run.json(name, "summary.json")))
-    chosen = [(group, distill_card(row, steps)) for group, (row, steps) in sample.items()]
-    options: dict[str, Counter] = {"model": Counter(), "outcome": Counter(), "reason": Counter()}
-    for (model, outcome, reason), _ in chosen:
-        options["model"][page.slug(model)] += 1
-        options["outcome"][outcome] += 1
-        options["reason"][reason] += 1
+    chosen = [row_steps for _, row_steps in sample.items()]
     note = (f"At most {cards_per_group} cards per model, outcome and error reason: a uniform sample "
             "(smallest hash of the example id), the same on every rebuild.")
-    sections.append(page.section("Examples", page.filter_bar(options, {"reason": "error reason"})
-                                 + page.cards(html for _, html in chosen), note))
+    examples = (page.filter_bar((_filters(row) for row, _ in chosen), {"reason": "error reason"})
+                + page.cards(distill_card(row, steps) for row, steps in chosen))
+    sections.append(page.section("Examples", examples, note))
     status = summary.get("status", "?")
     subtitle = (f"distill · {run.location} · status {status} · {summary.get('input', '?')} inputs · "
                 f"wall time {page.fmt(summary.get('wall_time_s'))} s")

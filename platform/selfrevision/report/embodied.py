@@ -1,4 +1,4 @@
-"""The embodied suite's report: Table 3 (success by model, method and block count), the
+"""The embodied suite's report: the paper's Table 4 (success by model, method and block count), the
 path-trace table when there is one, and a card per case with its initial and final scene.
 
 :func:`case_card` is also what ``gallery.html`` (:func:`selfrevision.sim.report.write_gallery`)
@@ -10,7 +10,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
@@ -53,14 +52,12 @@ def build(run: RunDir, summary: dict[str, Any], cards_per_group: int = page.DEFA
     for line in (run.text("cases.jsonl") or "").splitlines():
         record = json.loads(line)
         filters = case_filters(record)
-        sample.offer((filters["method"], filters["verdict"]), record["key"], lambda record=record: (
-            case_filters(record), case_card(record, lambda rel: page.thumbnail(path=run.uri(rel),
-                                                                               max_pixels=CASE_IMAGE_PIXELS))))
+        sample.offer((filters["method"], filters["verdict"]), record["key"], lambda record=record, filters=filters: (
+            filters, case_card(record, lambda rel: page.thumbnail(path=run.uri(rel), max_pixels=CASE_IMAGE_PIXELS))))
     chosen = [item for _, item in sample.items()]
-    options = {key: Counter(f[key] for f, _ in chosen) for key in ("method", "verdict", "goal", "blocks")}
     rates = {f"{r['model']} {r['method']} · {r['n_blocks']} blocks": float(r["success_rate"] or 0) for r in blocks}
     sections = [
-        page.section("Table 3: success rate by model, method and block count",
+        page.section("Table 4: success rate by model, method and block count",
                      page.table(["model", "method", "blocks", "cases", "successes", "success rate"],
                                 [(r["model"], r["method"], int(r["n_blocks"]), int(r["cases"]), int(r["successes"]),
                                   float(r["success_rate"] or 0)) for r in blocks])
@@ -69,7 +66,7 @@ def build(run: RunDir, summary: dict[str, Any], cards_per_group: int = page.DEFA
     if traces:
         sections.append(page.section("Path traces: per-step success", page.table(list(traces[0]), [
             list(r.values()) for r in traces])))
-    sections.append(page.section("Cases", page.filter_bar(options, {"blocks": "blocks"}) + page.cards(
+    sections.append(page.section("Cases", page.filter_bar(f for f, _ in chosen) + page.cards(
         card for _, card in chosen), f"At most {cards_per_group} cases per model/method and verdict; every case is "
                                      "in gallery.html and labels.csv."))
     subtitle = (f"evaluate suite=embodied · {run.location} · status {summary.get('status', '?')} · "

@@ -11,30 +11,30 @@ The agreement suite has no judgments: its report shows the agreement table.
 from __future__ import annotations
 
 import json
-from collections import Counter
 from typing import Any
 
 import pyarrow.parquet as pq
 
+from selfrevision.evaluate.judge import CRITERIA, side_of
 from selfrevision.report import page
 from selfrevision.report.rundir import RunDir
 
-CRITERIA = ("Coverage", "Ordering", "Completeness", "Image-Grounded", "Overall")
+# The columns of the evaluate job's judgments.parquet (selfrevision.evaluate.suites.JUDGMENT_COLUMNS) a card shows.
 JUDGMENT_COLUMNS = ["dataset", "label", "key", "image_path", "request", "target_plan", "baseline_plan", "identical",
                     *CRITERIA, "orders"]
 
 
-def _side(label: str | None, plan_a: str) -> str:
-    other = "baseline" if plan_a == "target" else "target"
-    return {"A": plan_a, "B": other, "TIE": "tie"}.get(str(label).strip().upper(), "unparsed")
+def _side(order: dict[str, Any], criterion: str) -> str:
+    """The side an order's label names for ``criterion``, as the judge combines orders."""
+    return side_of((order.get("labels") or {}).get(criterion), order.get("plan_a", "target") == "target",
+                   bool(order.get("error")))
 
 
 def disagreements(orders: list[dict[str, Any]]) -> list[str]:
     """The criteria whose orders name different sides."""
     if len(orders) < 2:
         return []
-    return [c for c in CRITERIA
-            if len({_side((o.get("labels") or {}).get(c), o.get("plan_a", "target")) for o in orders}) > 1]
+    return [c for c in CRITERIA if len({_side(o, c) for o in orders}) > 1]
 
 
 def _table1(comparisons: list[dict[str, Any]]) -> str:
@@ -49,15 +49,16 @@ def _table1(comparisons: list[dict[str, Any]]) -> str:
     return page.table(["dataset", "model", "comparison", "n", *CRITERIA, "Imp. [95% CI]", "+#Inf"], rows)
 
 
-def _order_cell(label: str | None, plan_a: str) -> str:
-    return f"<td>{page.esc(label or '-')} → {page.esc(_side(label, plan_a))}</td>"
+def _order_cell(order: dict[str, Any], criterion: str) -> str:
+    label = (order.get("labels") or {}).get(criterion)
+    return f"<td>{page.esc(label or '-')} → {page.esc(_side(order, criterion))}</td>"
 
 
 def _card(row: dict[str, Any], disagree: list[str]) -> str:
     orders = json.loads(row["orders"] or "[]")
     per_order = "".join(
         f"<tr><td>Plan A = {page.esc(o.get('plan_a'))}</td>"
-        + "".join(_order_cell((o.get("labels") or {}).get(c), o.get("plan_a", "target")) for c in CRITERIA)
+        + "".join(_order_cell(o, c) for c in CRITERIA)
         + f"<td>{page.esc(o.get('error') or '')}</td></tr>" for o in orders)
     outcome = "".join(f"<td>{page.badge(row[c], {'target': 'ok', 'baseline': 'bad'}.get(row[c], ''))}</td>"
                       for c in CRITERIA)
@@ -99,16 +100,13 @@ def build(run: RunDir, summary: dict[str, Any], cards_per_group: int = page.DEFA
                 sample.offer(group, f"{row['dataset']}/{row['label']}/{row['key']}",
                              lambda row=row, disagree=disagree: (_filters(row, disagree), _card(row, disagree)))
     chosen = [item for _, item in sample.items()]
-    options: dict[str, Counter] = {k: Counter() for k in ("dataset", "comparison", "overall", "disagree")}
-    for filters, _ in chosen:
-        for key, value in filters.items():
-            options[key].update(value if isinstance(value, list) else [value])
     meta = {k: results.get(k) for k in ("judge", "judge_engine", "prompt", "orders", "unparsed_policy", "seed")}
     sections = [
         page.section("Table 1: win rates (baseline ⇔ target, %)", page.key_values(meta) + _table1(comparisons)),
         page.section("Imp. (Overall target win − baseline win, %) with 95% bootstrap intervals",
                      page.interval_chart(intervals, unit=" %")),
-        page.section("Judgments", page.filter_bar(options, {"overall": "Overall", "disagree": "orders disagree on"})
+        page.section("Judgments",
+                     page.filter_bar((f for f, _ in chosen), {"overall": "Overall", "disagree": "orders disagree on"})
                      + page.cards(card for _, card in chosen),
                      f"Pairs whose orders disagree first; at most {cards_per_group} per dataset, comparison, "
                      "Overall outcome and agreement (a uniform sample by example)."),

@@ -21,7 +21,7 @@ import heapq
 import html
 import io
 import math
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
@@ -281,9 +281,14 @@ def word_diff(before: str | None, after: str | None) -> str:
     return f"<pre>{' '.join(out)}</pre>"
 
 
-def filter_bar(options: Mapping[str, Mapping[str, int]], labels: Mapping[str, str] | None = None) -> str:
-    """One select per key (``{key: {value: count}}``); counts are the cards carrying each value."""
+def filter_bar(filters: Iterable[Mapping[str, str | Sequence[str]]], labels: Mapping[str, str] | None = None) -> str:
+    """One select per key of the cards' ``filters`` (what each card gives :func:`card` as ``data``),
+    each value with the number of cards carrying it."""
     labels = labels or {}
+    options: dict[str, Counter] = {}
+    for data in filters:
+        for key, value in data.items():
+            options.setdefault(key, Counter()).update([value] if isinstance(value, str) else value)
     selects = []
     for key, values in options.items():
         opts = "".join(f'<option value="{esc(v)}">{esc(v)} ({n})</option>' for v, n in sorted(values.items()))

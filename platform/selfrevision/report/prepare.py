@@ -12,11 +12,13 @@ from collections import Counter, defaultdict
 from typing import Any
 
 from selfrevision.io import iter_shards
+from selfrevision.prepare.records import ERROR, FILTERED, KEPT
 from selfrevision.report import page
 from selfrevision.report.rundir import RunDir
 
+# The columns of the prepare job's shards (selfrevision.prepare.records) the report uses.
 DECISION_COLUMNS = ["image_id", "image_path", "category", "status", "stage", "reasons", "error", "n_pairs"]
-PAIR_COLUMNS = ["image_id", "request"]
+REQUEST_COLUMNS = ["image_id", "request"]
 
 
 def _reason(row: dict[str, Any]) -> str:
@@ -28,7 +30,7 @@ def _filters(row: dict[str, Any]) -> dict[str, str]:
 
 
 def _card(row: dict[str, Any], requests: list[str]) -> str:
-    kind = {"kept": "ok", "error": "bad"}.get(row["status"], "")
+    kind = {KEPT: "ok", ERROR: "bad"}.get(row["status"], "")
     listed = "".join(f"<li>{page.esc(r)}</li>" for r in requests)
     body = (page.img(row["thumbnail"], row["image_path"] or "")
             + f"<p>{page.badge(row['status'], kind)}{page.esc(row['category'])}</p>"
@@ -52,21 +54,20 @@ def build(run: RunDir, summary: dict[str, Any], cards_per_group: int = page.DEFA
             by_category[row["category"] or ""][row["status"]] += 1
             for reason in row["reasons"] or []:
                 by_reason[f"{row['status']}: {reason}"] += 1
-            if row["status"] == "kept":
+            if row["status"] == KEPT:
                 requests_per_image[int(row["n_pairs"] or 0)] += 1
             sample.offer((row["status"], _reason(row)), row["image_id"], lambda row=row: _sampled(row))
     chosen = [row for _, row in sample.items()]
-    kept = {row["image_id"] for row in chosen if row["status"] == "kept"}
+    kept = {row["image_id"] for row in chosen if row["status"] == KEPT}
     requests: dict[str, list[str]] = defaultdict(list)
-    for table in iter_shards(run.uri("pairs"), columns=PAIR_COLUMNS):
+    for table in iter_shards(run.uri("pairs"), columns=REQUEST_COLUMNS):
         for row in table.to_pylist():
             if row["image_id"] in kept:
                 requests[row["image_id"]].append(row["request"])
 
-    rates = {c or "-": n["kept"] / max(sum(n.values()), 1) for c, n in sorted(by_category.items())}
-    category_rows = [(c or "-", n["kept"], n["filtered"], n["error"], round(n["kept"] / max(sum(n.values()), 1), 3))
+    rates = {c or "-": n[KEPT] / max(sum(n.values()), 1) for c, n in sorted(by_category.items())}
+    category_rows = [(c or "-", n[KEPT], n[FILTERED], n[ERROR], round(rates[c or "-"], 3))
                      for c, n in sorted(by_category.items())]
-    options = {key: Counter(_filters(row)[key] for row in chosen) for key in ("status", "reason", "category")}
     totals = summary.get("totals") or {}
     overview = page.key_values({k: totals.get(k) for k in ("decisions", "kept", "filtered", "errors", "keep_rate",
                                                            "pairs")})
@@ -78,7 +79,7 @@ def build(run: RunDir, summary: dict[str, Any], cards_per_group: int = page.DEFA
             page.chart("generated requests per kept image",
                        page.bar_chart({str(k): n for k, n in sorted(requests_per_image.items())})),
         ) + page.table(["category", "kept", "filtered", "error", "keep rate"], category_rows)),
-        page.section("Contact sheet", page.filter_bar(options)
+        page.section("Contact sheet", page.filter_bar(_filters(row) for row in chosen)
                      + page.cards((_card(row, requests.get(row["image_id"], [])) for row in chosen), narrow=True),
                      f"At most {cards_per_group} images per status and first reason (a uniform sample by image id)."),
     ]

@@ -21,8 +21,9 @@ from selfrevision.report.rundir import RunDir
 
 def _storage(run: RunDir, summary: dict[str, Any]) -> RunDir | None:
     for candidate in (run.uri("checkpoints"), posixpath.dirname(str(summary.get("best_checkpoint") or "").rstrip("/"))):
-        if candidate and RunDir(candidate).is_dir():
-            return RunDir(candidate)
+        storage = RunDir(candidate) if candidate else None
+        if storage and storage.is_dir():
+            return storage
     return None
 
 

@@ -11,7 +11,7 @@ Modules, from the world up:
 - :mod:`~selfrevision.sim.code_policy`, :mod:`~selfrevision.sim.sandbox` — code as policies;
 - :mod:`~selfrevision.sim.evaluation` — running cases (:func:`~selfrevision.sim.evaluation.run_cases`);
 - :mod:`~selfrevision.sim.traces` — HAMSTER-style path traces;
-- :mod:`~selfrevision.sim.report` — Table 3, trace table, gallery and human labels.
+- :mod:`~selfrevision.sim.report` — Table 4 (block success), trace table, gallery and human labels.
 
 Nothing is imported here, so reading the settings does not load pybullet.
 """

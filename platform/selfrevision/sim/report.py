@@ -1,6 +1,6 @@
 """Tables, gallery and human labels for the embodied suite.
 
-- :func:`write_block_table`: the paper's Table 3 (success rate by model, method and block count)
+- :func:`write_block_table`: the paper's Table 4 (success rate by model, method and block count)
   as ``block_success.csv`` and ``block_success.md``.
 - :func:`write_trace_table`: the per-step trace success rate by model and method
   (``trace_success.csv`` / ``.md``).
@@ -18,7 +18,7 @@ from __future__ import annotations
 import csv
 import html
 import io
-from collections import Counter, defaultdict
+from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -112,11 +112,10 @@ def write_gallery(records: Sequence[dict], out_dir: str | Path, title: str = "Em
     out.mkdir(parents=True, exist_ok=True)
     note = (f"{len(records)} cases: initial and final scene, automatic verdict (score: lower is closer to the "
             "goal's template; success at or below the threshold). Label cases in labels.csv.")
-    options = {key: Counter(case_filters(r)[key] for r in records) for key in ("method", "verdict", "goal", "blocks")}
-    cards = page.cards(case_card(r, lambda rel: html.escape(rel)) for r in records)
+    cases = page.filter_bar(map(case_filters, records)) + page.cards(
+        case_card(r, lambda rel: html.escape(rel)) for r in records)
     gallery = out / "gallery.html"
-    write_text_atomic(gallery, page.render_page(title, str(out), [page.section("Cases", page.filter_bar(options)
-                                                                                + cards, note)]))
+    write_text_atomic(gallery, page.render_page(title, str(out), [page.section("Cases", cases, note)]))
     sheet = out / "labels.csv"
     _write_csv(sheet, [{"key": r["key"], "goal": r["goal"], "auto_success": int(bool(r["auto_success"])),
                         "human_label": "", "notes": ""} for r in records],

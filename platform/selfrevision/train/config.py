@@ -13,7 +13,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from selfrevision.config.schema import JobConfig, StrictModel
-from selfrevision.prompts import system_prompt_text
+from selfrevision.prompts import SystemPrompt
 
 PromptFormat = Literal["bare_request", "planning_instruction"]
 
@@ -34,7 +34,7 @@ class TrainDataConfig(StrictModel):
     # A system@<version> template sent as every example's system turn (system@authors-v1: the
     # published code's robot-planner prompt; the default is Qwen2.5-VL's own default text), or
     # null / "" for none. Saved with the checkpoint (as text) so evaluation sends the same.
-    system_prompt: str | None = "system@qwen-default-v1"
+    system_prompt: SystemPrompt = "system@qwen-default-v1"
     planning_prompt: str = "initial_plan"
     # Wrap the completion in <plan>...</plan> (null: exactly when the planning instruction asks for it).
     wrap_plan_tags: bool | None = None
@@ -44,14 +44,6 @@ class TrainDataConfig(StrictModel):
     max_completion_tokens: int = Field(500, ge=1)
     # Pixel budget per image (null: the model's ``local.max_pixels``, the same budget the engines use).
     max_pixels: int | None = Field(None, ge=28 * 28)
-
-    @model_validator(mode="after")
-    def _check(self) -> TrainDataConfig:
-        try:
-            system_prompt_text(self.system_prompt)
-        except ValueError as exc:
-            raise ValueError(f"system_prompt: {exc}") from None
-        return self
 
 
 class OptimConfig(StrictModel):
