@@ -37,7 +37,8 @@ test-vllm: $(STAMP)
 	.venv-vllm/bin/python -m pytest tests/vllm -q -rs --durations=15 -p no:cacheprovider $(PYTEST_ARGS)
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check platform pipelines jobs tests infra
+	$(VENV)/bin/ruff check platform pipelines benchmarks jobs tests infra
+	$(VENV)/bin/lint-imports --no-cache
 
 clean:
 	rm -rf runs .pytest_cache

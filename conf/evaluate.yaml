@@ -30,11 +30,18 @@ comparisons: []
 #  - {target: gpt-4o, baseline: "qwen-3b:p0", group: qwen-3b}
 
 judge:
-  engine: openai          # openai | transformers | vllm
-  model: gpt-4o
-  name: null              # identity in the cache (default: model)
-  base_url: https://api.openai.com/v1
-  api_key_env: OPENAI_API_KEY   # the variable's NAME; the key is read from the environment only
+  model:                  # any model on any engine: every engine knob of the judge is here
+    path: gpt-4o
+    engine: openai        # openai | transformers | vllm
+    batch_size: 64
+    num_gpus: 0           # a local judge
+    openai:
+      base_url: https://api.openai.com/v1
+      api_key_env: OPENAI_API_KEY   # the variable's NAME; the key is read from the environment only
+      max_concurrency: 8
+      timeout_s: 120
+      max_retries: 6
+  name: null              # identity in the cache (default: model.path)
   prompt: judge_pairwise  # judge_pairwise@project-v1 | judge_pairwise@authors-v1 (the published judge)
   rubric_prompt: judge_rubric
   orders: both            # both: a win needs both orders to agree | single: one seeded random order
@@ -45,11 +52,6 @@ judge:
   parse_retries: 2
   retry_temperature: 0.7
   replicate: 0            # independent judge samples (agreement studies)
-  batch_size: 64
-  max_concurrency: 8
-  timeout_s: 120
-  max_retries: 6
-  num_gpus: 0             # a local judge
 
 absolute: false           # also score every compared plan with the 1-5 rubric
 unparsed: exclude         # exclude | tie (published behaviour: stays in the denominator, nobody wins)

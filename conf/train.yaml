@@ -6,12 +6,12 @@ input: null
 image_root: null       # joined to relative image paths of the shards
 limit: null            # use at most this many usable rows (a stable subset)
 seed: 42               # the published code's seed
-models:
-  - name: tiny-qwen2.5-vl   # also the distill model folder read under input= (see data.source_model)
-    path: tiny:qwen2_5_vl
-    local:
-      max_pixels: 200704    # 448x448: the same pixel budget the engines use at inference
-      attn_implementation: null   # e.g. sdpa; Gemma 3 must not use flash attention
+model:                 # the one model fine-tuned; model=PATH sets model.path
+  name: tiny-qwen2.5-vl   # also the distill model folder read under input= (see data.source_model)
+  path: tiny:qwen2_5_vl
+  local:
+    max_pixels: 200704    # 448x448: the same pixel budget the engines use at inference
+    attn_implementation: null   # e.g. sdpa; Gemma 3 must not use flash attention
 data:
   keep: finished       # finished | improved (only plans that beat p0); error rows never
   strategy: null       # only rows of this distill strategy
@@ -23,7 +23,7 @@ data:
   dev_size: 100        # held-out dev examples (best checkpoint by dev loss)
   dev_salt: selfrevision-dev-v1
   max_completion_tokens: 500
-  max_pixels: null     # null: models[0].local.max_pixels
+  max_pixels: null     # null: model.local.max_pixels
 optim:
   epochs: 4
   max_steps: null

@@ -91,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
                   "scaling.cpus_per_worker=0.5", "optim.max_steps=4", "optim.eval_steps=2", "data.dev_size=2",
                   "optim.per_device_batch_size=2", "optim.gradient_accumulation_steps=1", *common)
         checkpoint = summary(runs["train"])["best_checkpoint"]
-        run_stage("evaluate", f"input={runs['distill']}", "run_name=evaluate", f"judge.base_url={server.base_url}",
+        run_stage("evaluate", f"input={runs['distill']}", "run_name=evaluate",
+                  f"judge.model.openai.base_url={server.base_url}",
                   f"sources={{sft: {{kind: checkpoint, label: SFT, max_tokens: 32, model: {{path: '{checkpoint}'}}}}}}",
                   f"comparisons=[{{target: sft, baseline: '{MODEL}:p0'}}, {{target: '{MODEL}:final_plan', "
                   f"baseline: '{MODEL}:p0'}}]", *common)

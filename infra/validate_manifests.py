@@ -178,7 +178,8 @@ def job_schema(script: Path) -> type:
 
 def entrypoint_problems(where: str, entrypoint: Any) -> list[str]:
     """``python /app/jobs/<job>.py [config=/app/...] key=value ...``, checked with the job's own loader."""
-    from selfrevision.config import ConfigError, load_config
+    from selfrevision.config import load_config
+    from selfrevision.errors import ConfigError
 
     if not isinstance(entrypoint, str):
         return [f"{where}: the entrypoint must be a string"]

@@ -1,7 +1,7 @@
 """Benchmarks: ``python jobs/benchmark.py [suite ...] [output=FILE] [scale=1.0] [reps=3]``.
 
 Runs the named suites (default: all of them), prints one table and writes a JSON file with every
-figure, the machine, the package versions and the arguments. See ``selfrevision.benchmarks``.
+figure, the machine, the package versions and the arguments. See ``benchmarks``.
 """
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import json
 import sys
 from pathlib import Path
 
-from selfrevision.benchmarks import SUITES
-from selfrevision.benchmarks.harness import machine_info
+from benchmarks import SUITES
+from benchmarks.harness import machine_info
 from selfrevision.io.atomic import write_json_atomic
 
 
@@ -39,7 +39,7 @@ def main(argv: list[str]) -> int:
     report = {"machine": machine_info(), "config": {"suites": suites or list(SUITES), "scale": scale,
                                                     "reps": reps}, "suites": {}}
     for suite in suites or SUITES:
-        module = importlib.import_module(f"selfrevision.benchmarks.{suite}")
+        module = importlib.import_module(f"benchmarks.{suite}")
         print(f"benchmark: running {suite} ...", file=sys.stderr, flush=True)
         report["suites"][suite] = module.run(scale=scale, reps=reps)
     rows: list[tuple[str, str]] = []

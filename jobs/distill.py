@@ -7,7 +7,8 @@ the tiny local Qwen2.5-VL, local Ray. See the README for real checkpoints and cl
 
 import sys
 
-from pipelines.distill_job import DistillConfig, run_distill
+from pipelines.distill_job import run_distill
+from selfrevision.distill.config import DistillConfig
 from selfrevision.runtime import run_job
 
 if __name__ == "__main__":

@@ -4,24 +4,14 @@
 with the pairwise LLM judge and writes results.json / results.csv / table1.md / imp.png into
 ``<output_dir>/<run_name>/``. ``python jobs/evaluate.py agreement agreement.human=[...]
 agreement.model=[...]`` (the same as ``suite=agreement``) measures judge reliability. Defaults:
-``conf/evaluate.yaml``; suites: ``selfrevision.evaluate.suites``.
+``conf/evaluate.yaml``; suites: ``pipelines.evaluate_job.SUITES``.
 """
-
-from __future__ import annotations
 
 import sys
 
+from pipelines.evaluate_job import run_evaluation, suite_shorthand
 from selfrevision.evaluate.config import EvaluateConfig
-from selfrevision.evaluate.suites import SUITES, run_evaluation
-from selfrevision.runtime import HELP_WORDS, run_job
-
-
-def main(argv: list[str]) -> int:
-    # A bare suite name is shorthand for suite=<name> (but `--help judge` asks for the judge section).
-    args = [f"suite={a}" if a in SUITES and (i == 0 or argv[i - 1] not in HELP_WORDS) else a
-            for i, a in enumerate(argv)]
-    return run_job("evaluate", EvaluateConfig, run_evaluation, args)
-
+from selfrevision.runtime import run_job
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    sys.exit(run_job("evaluate", EvaluateConfig, run_evaluation, suite_shorthand(sys.argv[1:])))

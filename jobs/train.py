@@ -8,7 +8,7 @@ same ``run_name`` resumes from the latest checkpoints. Defaults: ``conf/train.ya
 
 import sys
 
-from pipelines.train import run_train
+from pipelines.train_job import run_train
 from selfrevision.runtime import run_job
 from selfrevision.train.config import TrainConfig
 

@@ -22,7 +22,7 @@ import ray.data
 
 from selfrevision.config.schema import ModelConfig
 from selfrevision.engines.base import Engine
-from selfrevision.engines.vllm_engine import ray_resources
+from selfrevision.engines.resources import ray_resources
 
 # What a pipeline's model actors build their engine with (default ``build_engine``; benchmarks
 # pass an engine double).

@@ -2,7 +2,8 @@
 
 Stages, one concern each:
 
-1. ``read_pairs``: the job's ``input=`` as pair rows (demo set, CSV, parquet, image folder).
+1. ``read_pairs`` (:mod:`selfrevision.data.inputs`): the job's ``input=`` as pair rows (demo set,
+   CSV, parquet, image folder).
 2. :func:`resolve_examples` (CPU tasks): read each image's bytes once, derive the stable example
    id (hash of image content and request) and mark unusable inputs (missing file, empty request)
    with an error reason so they become error rows instead of disappearing.
@@ -14,7 +15,8 @@ Stages, one concern each:
    flight across all those batches, each moving on as soon as its own replies arrive; so
    ``max_active``, not ``examples_per_batch``, sets how busy the engine is. When a batch's last
    example is done, the batch is written as one atomic shard under ``<run_dir>/<model>/shards/``
-   and only small summary rows go back to the driver.
+   (rows of :data:`selfrevision.distill.records.SHARD_SCHEMA`) and only small summary rows go
+   back to the driver.
 
 Exactly-once: shard names derive from their ids, so a retried batch replaces its own shard; the
 driver removes any id written twice by different batches when the run ends
@@ -36,41 +38,9 @@ from selfrevision.config.schema import ModelConfig
 from selfrevision.data.images import DEFAULT_MAX_DECODE_PIXELS, ImageError, decode_image, read_image_bytes
 from selfrevision.data.pairs import example_id
 from selfrevision.distill import ExampleScheduler, LoopConfig, LoopExample, LoopResult
+from selfrevision.distill.config import DistillConfig
+from selfrevision.distill.records import PASSTHROUGH, SHARD_SCHEMA, SUMMARY_COLUMNS
 from selfrevision.io import ShardWriter
-
-# The columns every distill shard has, in order (an explicit schema keeps all-error shards and
-# normal shards readable as one dataset).
-SHARD_SCHEMA = pa.schema([
-    ("example_id", pa.string()),
-    ("pair_id", pa.string()),
-    ("model", pa.string()),
-    ("strategy", pa.string()),
-    ("image_path", pa.string()),
-    # Only for inputs that came as bytes (no path to point at): training needs the image itself.
-    ("image_bytes", pa.binary()),
-    ("request", pa.string()),
-    ("source", pa.string()),
-    ("category", pa.string()),
-    ("reference_plan", pa.string()),
-    ("p0", pa.string()),
-    ("final_plan", pa.string()),
-    ("improved", pa.bool_()),
-    ("rounds", pa.int32()),
-    ("n_calls", pa.int32()),
-    ("prompt_tokens", pa.int64()),
-    ("completion_tokens", pa.int64()),
-    ("wall_time_s", pa.float64()),
-    ("engine_time_s", pa.float64()),
-    ("p0_parsed", pa.bool_()),
-    ("final_parsed", pa.bool_()),
-    ("flags", pa.string()),
-    ("trace", pa.string()),
-    ("error", pa.string()),
-    ("node_id", pa.string()),
-])
-SUMMARY_COLUMNS = ["example_id", "model", "error", "improved", "rounds", "n_calls", "prompt_tokens",
-                   "completion_tokens", "wall_time_s", "engine_time_s", "node_id"]
-PASSTHROUGH = ["pair_id", "image_path", "source", "category", "reference_plan"]
 
 
 def _text(value: Any) -> str | None:
@@ -127,9 +97,7 @@ class DistillWorker:
         self.node_id = ray.get_runtime_context().get_node_id()
 
     def _error_row(self, row: dict, reason: str) -> dict:
-        return {"example_id": row["example_id"], "request": row["request"], "p0": None, "final_plan": None,
-                "improved": False, "rounds": 0, "n_calls": 0, "prompt_tokens": 0, "completion_tokens": 0,
-                "wall_time_s": 0.0, "engine_time_s": 0.0, "flags": "{}", "trace": "[]", "error": reason}
+        return LoopResult.failure(row["example_id"], row["request"], self.loop.strategy, reason).to_row()
 
     def _examples(self, rows: list[dict]) -> tuple[dict[str, dict], list[LoopExample]]:
         """Error rows for unusable inputs, and the decoded examples to run."""
@@ -183,34 +151,30 @@ async def _all(coroutines: Iterable[Coroutine[Any, Any, LoopResult]]) -> list[Lo
         raise
 
 
-def build_model_branch(examples, model: ModelConfig, loop: LoopConfig, shards_dir: str, done: set[str],
-                       examples_per_batch: int, max_decode_pixels: int, task_num_cpus: float,
+def build_model_branch(examples, model: ModelConfig, cfg: DistillConfig, shards_dir: str, done: set[str],
                        engine_factory: EngineFactory | None = None):
     """The examples this model still has to do, through its own actor pool."""
-    todo = examples.filter(lambda row: row["example_id"] not in done, num_cpus=task_num_cpus) if done else examples
+    num_cpus = cfg.ray.task_num_cpus
+    todo = examples.filter(lambda row: row["example_id"] not in done, num_cpus=num_cpus) if done else examples
     return todo.map_batches(
         DistillWorker,
-        fn_constructor_kwargs={"model": model.model_dump(), "loop": loop.model_dump(), "shards_dir": shards_dir,
-                               "max_decode_pixels": max_decode_pixels, "engine_factory": engine_factory},
-        batch_size=examples_per_batch,
+        fn_constructor_kwargs={"model": model.model_dump(), "loop": cfg.loop.model_dump(), "shards_dir": shards_dir,
+                               "max_decode_pixels": cfg.max_decode_pixels, "engine_factory": engine_factory},
+        batch_size=cfg.examples_per_batch,
         batch_format="pandas",
         **model_pool(model),
     )
 
 
-def build_pipeline(pairs, models: list[ModelConfig], loop: LoopConfig, shards_dirs: dict[str, str],
-                   done: dict[str, set[str]], examples_per_batch: int, max_request_chars: int,
-                   task_num_cpus: float, max_decode_pixels: int, engine_factory: EngineFactory | None = None):
-    """One dataset whose execution runs every model's actor pool in parallel."""
+def build_pipeline(pairs, cfg: DistillConfig, shards_dirs: dict[str, str], done: dict[str, set[str]],
+                   engine_factory: EngineFactory | None = None):
+    """One dataset whose execution runs every model of ``cfg.models``'s actor pool in parallel."""
     # One block per actor call: an actor pool takes whole blocks, so an input read as a few large
     # blocks (a CSV, small parquet files that Ray Data reads together) would keep one replica busy
     # while the others idle. Streaming, no shuffle; Ray Data runs it as 1-CPU tasks of its own.
-    examples = pairs.map_batches(resolve_examples, fn_kwargs={"max_request_chars": max_request_chars},
-                                 batch_format="pandas", num_cpus=task_num_cpus,
-                                 ).repartition(target_num_rows_per_block=examples_per_batch)
-    branches = [
-        build_model_branch(examples, m, loop, shards_dirs[m.name], done[m.name], examples_per_batch,
-                           max_decode_pixels, task_num_cpus, engine_factory)
-        for m in models
-    ]
+    examples = pairs.map_batches(resolve_examples, fn_kwargs={"max_request_chars": cfg.max_request_chars},
+                                 batch_format="pandas", num_cpus=cfg.ray.task_num_cpus,
+                                 ).repartition(target_num_rows_per_block=cfg.examples_per_batch)
+    branches = [build_model_branch(examples, m, cfg, shards_dirs[m.name], done[m.name], engine_factory)
+                for m in cfg.models]
     return branches[0].union(*branches[1:]) if len(branches) > 1 else branches[0]

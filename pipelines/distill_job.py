@@ -1,7 +1,9 @@
 """The distill job's driver: configuration, resume bookkeeping, progress, tracking and summaries.
 
 ``jobs/distill.py`` is only ``run_job("distill", DistillConfig, run_distill)``; everything the
-driver does around the Ray Data pipeline (:mod:`pipelines.distill`) lives here.
+driver does around the Ray Data pipeline (:mod:`pipelines.distill`) lives here. The schema is
+:class:`selfrevision.distill.config.DistillConfig`, the shards' columns
+:mod:`selfrevision.distill.records`.
 """
 
 from __future__ import annotations
@@ -11,14 +13,11 @@ import time
 from collections import Counter
 from typing import Any
 
-from pydantic import Field
-
 from pipelines.actor_pool import EngineFactory
-from pipelines.distill import SHARD_SCHEMA, build_pipeline
-from selfrevision.config.schema import JobConfig
-from selfrevision.data.images import DEFAULT_MAX_DECODE_PIXELS
-from selfrevision.data.pairs import read_pairs
-from selfrevision.distill import LoopConfig
+from pipelines.distill import build_pipeline
+from selfrevision.data.inputs import read_pairs
+from selfrevision.distill.config import DistillConfig
+from selfrevision.distill.records import SHARD_SCHEMA, shard_columns
 from selfrevision.io import (
     deduplicate_shards,
     iter_shards,
@@ -32,24 +31,9 @@ from selfrevision.runtime import RunContext, init_ray
 from selfrevision.tracking import Tracker
 
 
-class DistillConfig(JobConfig):
-    """``conf/distill.yaml``: the shared job contract plus the loop and the pipeline's knobs."""
-
-    loop: LoopConfig = Field(default_factory=LoopConfig)
-    # Examples handed to one actor call and written as one shard when its last example is done: the
-    # shard size (a resume reads one id column per shard). How busy the engine is comes from
-    # loop.max_active, fed by models.N.max_concurrent_batches such batches at once.
-    examples_per_batch: int = Field(64, ge=1)
-    max_request_chars: int = Field(2000, ge=1)
-    max_decode_pixels: int = Field(DEFAULT_MAX_DECODE_PIXELS, ge=1)
-    # Seconds between progress lines in the log (done/total, examples/s, ETA, errors) and W&B points.
-    log_every_s: float = Field(10.0, gt=0)
-    samples_to_log: int = Field(16, ge=0)
-
-
 def model_summary(shards_dir: str, n_input: int, processed_now: int, wall_s: float) -> dict[str, Any]:
-    table = read_shards(shards_dir, columns=["example_id", "error", "improved", "rounds", "n_calls",
-                                             "prompt_tokens", "completion_tokens", "node_id"])
+    table = read_shards(shards_dir, columns=shard_columns("example_id", "error", "improved", "rounds", "n_calls",
+                                                          "prompt_tokens", "completion_tokens", "node_id"))
     rows = table.to_pylist() if table.num_rows else []
     ok = [r for r in rows if r["error"] is None]
     n_ok = max(len(ok), 1)
@@ -77,8 +61,8 @@ def log_samples(tracker: Tracker, shards_dir: str, n: int) -> None:
     if not tracker.enabled or n == 0:
         return
     samples: list[dict[str, Any]] = []
-    for table in iter_shards(shards_dir, columns=["example_id", "image_path", "request", "p0", "final_plan",
-                                                  "improved", "n_calls", "error"]):
+    columns = shard_columns("example_id", "image_path", "request", "p0", "final_plan", "improved", "n_calls", "error")
+    for table in iter_shards(shards_dir, columns=columns):
         samples.extend(table.slice(0, n - len(samples)).to_pylist())
         if len(samples) >= n:  # the first n rows: the later shards are never read
             break
@@ -102,8 +86,7 @@ def run_distill(cfg: DistillConfig, ctx: RunContext, engine_factory: EngineFacto
     for path in shards.values():
         remove_temporaries(path)  # a previous run killed mid-write
     done = {name: scan_done_ids(path) for name, path in shards.items()}
-    dataset = build_pipeline(pairs, cfg.models, cfg.loop, shards, done, cfg.examples_per_batch,
-                             cfg.max_request_chars, cfg.ray.task_num_cpus, cfg.max_decode_pixels, engine_factory)
+    dataset = build_pipeline(pairs, cfg, shards, done, engine_factory)
     tracker = Tracker(cfg.wandb, ctx.run_dir, cfg.run_name, cfg.model_dump(mode="json"), job_type="distill")
     todo = sum(max(n_input - len(d), 0) for d in done.values())
     started = last_log = time.time()

@@ -35,12 +35,11 @@ from PIL import Image
 from pipelines.actor_pool import EngineFactory, model_pool
 from selfrevision.config.schema import ModelConfig
 from selfrevision.data.images import ImageError, read_image_bytes
-from selfrevision.engines import build_engine
-from selfrevision.prepare.calls import CallOutcome, ask
+from selfrevision.engines import Engine, SamplingParams, build_engine
+from selfrevision.engines.asker import Answer, Asker, Query
 from selfrevision.prepare.checks import check_image, model_image_bytes, open_model_image
 from selfrevision.prepare.config import CallConfig, ChecksConfig, FilterConfig, GoalsConfig, PrepareConfig, SourceConfig
-from selfrevision.prepare.filter import decide as filter_decision
-from selfrevision.prepare.filter import parse_filter_reply
+from selfrevision.prepare.filter import apply_keep_if, parse_filter_reply
 from selfrevision.prepare.goals import goal_pair_id, parse_goals
 from selfrevision.prepare.records import ERROR, FILTERED, KEPT, PENDING, decide, new_row, to_table
 from selfrevision.prepare.sources import CANDIDATE_SCHEMA, Listing, image_id, parquet_image
@@ -103,6 +102,13 @@ def select_parquet_rows(batch: pa.Table, source: dict[str, Any], todo: dict[str,
     return pa.table(out, schema=CANDIDATE_SCHEMA.append(pa.field("image_bytes", pa.binary())))
 
 
+def stage_asker(engine: Engine, cfg: CallConfig, seed: int) -> Asker:
+    """How a model stage asks about an image: ``cfg``'s sampling and retries; a failed request is
+    asked again too, since here it would decide the image's row."""
+    return Asker(engine, SamplingParams(cfg.temperature, cfg.top_p, cfg.max_tokens), retries=cfg.retries,
+                 retry_temperature=cfg.retry_temperature, seed=seed, retry_errors=True)
+
+
 class ModelStage:
     """One replica of one model, running the steps it serves (``filter``, ``goals`` or both)."""
 
@@ -121,8 +127,9 @@ class ModelStage:
         self.goals = GoalsConfig.model_validate(goals_cfg)
         self.filter_prompt = get_prompt(self.filter.prompt)
         self.goal_prompt = get_prompt(self.goals.prompt)
-        self.seed = seed
         self.engine = (engine_factory or build_engine)(self.model)
+        self.askers = {"filter": stage_asker(self.engine, self.filter, seed),
+                       "goals": stage_asker(self.engine, self.goals, seed)}
         self.node_id = current_node_id()
 
     async def __call__(self, batch: pa.Table) -> pa.Table:
@@ -139,9 +146,10 @@ class ModelStage:
             await self.run_goals(row, image)
 
     async def _ask(self, row: dict, image: Image.Image, stage: str, prefix: str, prompt: PromptTemplate,
-                   cfg: CallConfig, parse: Callable[[str], ParseResult]) -> CallOutcome:
+                   parse: Callable[[str], ParseResult]) -> Answer:
         """Ask about ``row``'s image for ``stage`` and note what it cost in the row's ``<prefix>_*`` columns."""
-        outcome = await ask(self.engine, row["image_id"], image, prompt.render(), cfg, parse, self.seed, stage)
+        query = Query(f"{stage}/{row['image_id']}", prompt.render(), row["image_id"], image)
+        outcome = await self.askers[stage].answer(query, parse)
         row.update({
             f"{prefix}_reply": outcome.reply,
             f"{prefix}_attempts": outcome.attempts,
@@ -155,18 +163,18 @@ class ModelStage:
 
     async def run_filter(self, row: dict, image: Image.Image) -> None:
         keep_if = self.filter.keep_if
-        outcome = await self._ask(row, image, "filter", "filter", self.filter_prompt, self.filter,
+        outcome = await self._ask(row, image, "filter", "filter", self.filter_prompt,
                                   lambda text: parse_filter_reply(text, keep_if))
-        verdict = outcome.parsed.value if isinstance(outcome.parsed.value, dict) else None
+        verdict = outcome.value if isinstance(outcome.value, dict) else None
         row["filter_verdict"] = json.dumps(verdict) if verdict is not None else None
-        if outcome.engine_error:
-            decide(row, ERROR, "filter", ["engine_error"], outcome.engine_error)
+        if outcome.error:
+            decide(row, ERROR, "filter", ["engine_error"], outcome.error)
         elif outcome.ok:
-            decision = filter_decision(verdict, keep_if)
+            decision = apply_keep_if(verdict, keep_if)
             if not decision.keep:
                 decide(row, FILTERED, "filter", decision.reasons)
         elif self.filter.on_invalid == "error":
-            decide(row, ERROR, "filter", ["filter_invalid_reply"], outcome.parsed.error)
+            decide(row, ERROR, "filter", ["filter_invalid_reply"], outcome.parse_error)
         elif self.filter.on_invalid == "filter":
             decide(row, FILTERED, "filter", ["filter_invalid_reply"])
         else:  # keep: on to goal generation, with the reason noted
@@ -174,8 +182,7 @@ class ModelStage:
 
     async def run_goals(self, row: dict, image: Image.Image) -> None:
         n = self.goals.requests_per_image
-        outcome = await self._ask(row, image, "goals", "goal", self.goal_prompt, self.goals,
-                                  lambda text: parse_goals(text, n))
+        outcome = await self._ask(row, image, "goals", "goal", self.goal_prompt, lambda text: parse_goals(text, n))
         if outcome.ok:
             row["goals"] = [
                 {
@@ -185,13 +192,13 @@ class ModelStage:
                     "reference_plan": g.reference_plan,
                     "robot_response": g.robot_response,
                 }
-                for g in outcome.parsed.value
+                for g in outcome.value
             ]
             row["n_pairs"] = len(row["goals"])
             decide(row, KEPT, "goals", row["reasons"])
         else:
-            reason = "engine_error" if outcome.engine_error else "goals_invalid_reply"
-            decide(row, ERROR, "goals", [reason], outcome.engine_error or outcome.parsed.error)
+            reason = "engine_error" if outcome.error else "goals_invalid_reply"
+            decide(row, ERROR, "goals", [reason], outcome.error or outcome.parse_error)
 
 
 def model_groups(cfg: PrepareConfig) -> list[tuple[ModelConfig, list[str]]]:

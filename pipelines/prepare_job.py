@@ -31,14 +31,15 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from pipelines.prepare import EngineFactory, build_dataset
-from selfrevision.io import ShardWriter, deduplicate_shards, list_shards, read_shards, scan_done_ids
+from selfrevision.io import ShardWriter, deduplicate_shards, iter_shards, list_shards, read_shards, scan_done_ids
 from selfrevision.io.filesystems import resolve_filesystem
+from selfrevision.paths import conf_dir
 from selfrevision.prepare.config import PrepareConfig
 from selfrevision.prepare.records import DECISION_SCHEMA, ERROR, FILTERED, KEPT, PAIR_SCHEMA, pair_rows
 from selfrevision.prepare.select import category_counts, select_images, wanted_categories
 from selfrevision.prepare.sources import list_candidates, open_input
 from selfrevision.progress import Progress
-from selfrevision.runtime import RunContext, conf_dir, init_ray
+from selfrevision.runtime import RunContext, init_ray
 from selfrevision.tracking import Tracker
 
 log = logging.getLogger(__name__)
@@ -195,25 +196,31 @@ def totals(cfg: PrepareConfig, decisions_dir: str, pairs_dir: str, selected: pa.
         "goal_prompt_tokens",
         "goal_completion_tokens",
     ]
-    rows = read_shards(decisions_dir, columns=columns).to_pylist()
-    status = Counter(r["status"] for r in rows)
+    status, reasons, stages = Counter(), Counter(), Counter()
     by_category: dict[str, Counter] = defaultdict(Counter)
     for category, n in category_counts(selected).items():
         by_category[category]["selected"] = n
-    for r in rows:
-        by_category[r["category"] or ""][r["status"]] += 1
     usage = empty_usage()
-    add_usage(usage, rows)
+    # One shard at a time: the driver's memory stays that of one shard at any input size.
+    for shard in iter_shards(decisions_dir, columns=columns):
+        rows = shard.to_pylist()
+        for r in rows:
+            status[r["status"]] += 1
+            by_category[r["category"] or ""][r["status"]] += 1
+            reasons.update(r["reasons"] or [])
+            stages[f"{r['stage']}:{r['status']}"] += 1
+        add_usage(usage, rows)
+    decided = sum(status.values())
     pairs = read_shards(pairs_dir, columns=["pair_id"]).num_rows
     return {
-        "decisions": len(rows),
+        "decisions": decided,
         "kept": status[KEPT],
         "filtered": status[FILTERED],
         "errors": status[ERROR],
-        "keep_rate": status[KEPT] / max(len(rows), 1),
+        "keep_rate": status[KEPT] / max(decided, 1),
         "pairs": pairs,
-        "by_reason": dict(Counter(reason for r in rows for reason in r["reasons"] or []).most_common()),
-        "by_stage": dict(Counter(f"{r['stage']}:{r['status']}" for r in rows)),
+        "by_reason": dict(reasons.most_common()),
+        "by_stage": dict(stages),
         "by_category": {
             category: {
                 **counts,

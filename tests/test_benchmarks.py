@@ -57,7 +57,7 @@ def test_benchmark_job_runs_the_distill_and_efficiency_suites(tmp_path):
 def test_latency_suite_measures_both_runners_against_the_delayed_server():
     """The ``latency`` suite's measurement at a tiny scale (24 examples, 8 lanes, 0.1 s median delay);
     ``jobs/benchmark.py latency`` runs the same at 256 examples, 64 lanes, 0.4 s."""
-    from selfrevision.benchmarks import SUITES, latency
+    from benchmarks import SUITES, latency
     from selfrevision.distill import run_examples, run_examples_lockstep
 
     assert "latency" in SUITES
@@ -79,7 +79,7 @@ def test_latency_suite_measures_both_runners_against_the_delayed_server():
 def test_capped_lognormal_mean_matches_sampling():
     from statistics import NormalDist
 
-    from selfrevision.benchmarks.latency import capped_lognormal_mean
+    from benchmarks.latency import capped_lognormal_mean
 
     draws = [min(0.4 * math.exp(0.6 * NormalDist().inv_cdf((i + 0.5) / 20000)), 1.0) for i in range(20000)]
     assert capped_lognormal_mean(0.4, 0.6, 1.0) == pytest.approx(sum(draws) / len(draws), rel=1e-3)
@@ -97,7 +97,7 @@ def load_gpu_script():
 @pytest.mark.timeout(300)
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the CPU dry run")
 def test_gpu_script_dry_run_on_the_tiny_model(tmp_path, capsys):
-    from selfrevision.benchmarks import gpu
+    from benchmarks import gpu
 
     assert gpu.run(scale=0.1, reps=1) == {"skipped": "no GPU"}
     bench = load_gpu_script()
@@ -123,7 +123,7 @@ def test_gpu_script_dry_run_on_the_tiny_model(tmp_path, capsys):
 @pytest.mark.timeout(420)
 def test_overhead_suite_at_a_tiny_scale():
     """Both jobs with the instant engine double: every item accounted for, shards and resume scan."""
-    from selfrevision.benchmarks import overhead
+    from benchmarks import overhead
 
     report = overhead.run(scale=0.001)  # distill over 20 and 160 examples, prepare over 160 images
     assert set(report["distill"]) == {"20", "160"}
@@ -141,7 +141,7 @@ def test_overhead_suite_at_a_tiny_scale():
 @pytest.mark.timeout(420)
 def test_latency_through_the_distill_job_at_a_tiny_scale():
     """The delayed server through the whole job, both contenders; lane shares are shares."""
-    from selfrevision.benchmarks import latency_job
+    from benchmarks import latency_job
 
     report = latency_job.run(scale=8 / latency_job.EXAMPLES)
     for name in ("job", "one_batch"):

@@ -29,11 +29,11 @@ from selfrevision.config import load_config
 from selfrevision.evaluate.config import EvaluateConfig
 from selfrevision.evaluate.judge import parse_pairwise
 from selfrevision.io import read_shards
+from selfrevision.paths import REPO_ROOT, conf_dir
 from selfrevision.prepare.config import PrepareConfig
-from selfrevision.prepare.filter import decide, parse_filter_reply
+from selfrevision.prepare.filter import apply_keep_if, parse_filter_reply
 from selfrevision.prepare.goals import parse_goals
 from selfrevision.prompts import get_prompt
-from selfrevision.runtime import REPO_ROOT, conf_dir
 from tests.fakes.openai_server import FakeOpenAIServer, RecordedRequest
 from tests.fixtures import prepare_data as data
 from tests.fixtures.prepare_replies import PaperFormatServer
@@ -126,7 +126,7 @@ def test_prepare_distill_train_evaluate_hand_off_every_row(ray_local, tmp_path):
 
     # evaluate: input=<distill run dir>, the checkpoint as a source against distill's p0
     with FakeOpenAIServer(responder=scripted_judge) as judge:
-        argv = [f"input={runs / 'distill'}", "run_name=evaluate", f"judge.base_url={judge.base_url}",
+        argv = [f"input={runs / 'distill'}", "run_name=evaluate", f"judge.model.openai.base_url={judge.base_url}",
                 f"sources={{sft: {{kind: checkpoint, label: SFT, max_tokens: 16, model: {{path: '{checkpoint}'}}}}}}",
                 f"comparisons=[{{target: sft, baseline: '{MODEL}:p0'}}]", *common]
         done = run_job_process("evaluate", *argv, timeout=240)
@@ -159,7 +159,7 @@ def test_the_e2e_teacher_keeps_every_image_gives_three_requests_and_prefers_the_
 
     prepare = load_config(PrepareConfig, conf_dir() / "prepare.yaml", ["input=."])
     verdict = parse_filter_reply(ask(get_prompt(prepare.filter.prompt).render()), prepare.filter.keep_if)
-    assert verdict.ok and decide(verdict.value, prepare.filter.keep_if).keep
+    assert verdict.ok and apply_keep_if(verdict.value, prepare.filter.keep_if).keep
     goals = parse_goals(ask(get_prompt(prepare.goals.prompt).render()), prepare.goals.requests_per_image)
     assert goals.ok and len(goals.value) == prepare.goals.requests_per_image == 3
 

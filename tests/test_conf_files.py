@@ -4,8 +4,8 @@ from pathlib import Path
 
 import pytest
 
-from pipelines.distill_job import DistillConfig
 from selfrevision.config import load_config
+from selfrevision.distill.config import DistillConfig
 from selfrevision.evaluate.config import EvaluateConfig
 from selfrevision.prepare.config import PrepareConfig
 from selfrevision.sim.config import load_embodied_config

@@ -5,14 +5,16 @@ import sys
 from pathlib import Path
 
 import pytest
+from pydantic import Field
 
-from selfrevision.config import ConfigError, JobConfig, load_config
+from selfrevision.config import JobConfig, ModelConfig, MultiModelJobConfig, load_config
 from selfrevision.config.schema import StrictModel
+from selfrevision.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-class DemoJob(JobConfig):
+class DemoJob(MultiModelJobConfig):
     batch: int = 4
 
 
@@ -36,6 +38,26 @@ def test_model_and_engine_shorthands(tmp_path):
     assert [m.path for m in cfg.models] == ["/ckpt/sft-3b"]
     assert cfg.models[0].batch_size == 16  # other settings come from the first configured model
     assert cfg.models[0].engine == "openai" and cfg.models[0].name == "sft-3b"
+
+
+class OneModelJob(JobConfig):
+    planner: ModelConfig = Field(default_factory=lambda: ModelConfig(path="gpt-4o", engine="openai"))
+
+
+def test_a_string_for_a_model_sets_its_path_and_keeps_its_other_settings(tmp_path):
+    path = write_yaml(tmp_path, "planner:\n  batch_size: 16\n  openai: {max_retries: 1}\n")
+    cfg = load_config(OneModelJob, path, ["planner=Qwen/Qwen2.5-VL-3B-Instruct"])
+    assert (cfg.planner.path, cfg.planner.engine, cfg.planner.batch_size, cfg.planner.openai.max_retries) == (
+        "Qwen/Qwen2.5-VL-3B-Instruct", "openai", 16, 1)
+    assert cfg.planner.name == "Qwen2.5-VL-3B-Instruct"
+    # a name derived from the default path follows a path override; a given name stays
+    assert load_config(OneModelJob, path, ["planner.path=a/b"]).planner.name == "b"
+    named = write_yaml(tmp_path, "planner: {name: mine}\n")
+    assert load_config(OneModelJob, named, ["planner.path=a/b"]).planner.name == "mine"
+    assert load_config(OneModelJob, named, ["planner=a/b"]).planner.name == "b"
+    # a mapping replaces the model, and a string for a field that holds no model is just a string
+    assert load_config(OneModelJob, path, ["planner={path: c/d}"]).planner.engine == "transformers"
+    assert load_config(OneModelJob, path, ["input=planner"]).input == "planner"
 
 
 def test_unknown_key_names_key_and_valid_ones(tmp_path):
@@ -66,7 +88,7 @@ def test_bad_literal_and_bad_syntax(tmp_path):
 
 def test_duplicate_model_names_rejected():
     with pytest.raises(ValueError, match="duplicate"):
-        JobConfig(models=[{"path": "x/m"}, {"path": "y/m"}])
+        MultiModelJobConfig(models=[{"path": "x/m"}, {"path": "y/m"}])
 
 
 def test_nested_sections_are_strict():

@@ -13,11 +13,14 @@ from pathlib import Path
 import pytest
 
 from pipelines.actor_pool import model_pool
-from pipelines.distill_job import DistillConfig, run_distill
-from selfrevision.config import ConfigError, load_config
+from pipelines.distill_job import run_distill
+from selfrevision.config import load_config
 from selfrevision.config.schema import ModelConfig
+from selfrevision.distill.config import DistillConfig
+from selfrevision.errors import ConfigError
 from selfrevision.io import list_shards, read_shards
-from selfrevision.runtime import REPO_ROOT, run_job
+from selfrevision.paths import REPO_ROOT
+from selfrevision.runtime import run_job
 from tests.fakes.openai_server import FakeOpenAIServer, RecordedRequest
 from tests.support.pairs import write_pairs
 

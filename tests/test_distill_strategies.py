@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 
 import pytest
 from PIL import Image
 
-from selfrevision.config import ConfigError
 from selfrevision.config.loader import load_config
 from selfrevision.distill import LoopConfig, LoopExample, LoopResult, run_examples, run_examples_lockstep
+from selfrevision.errors import ConfigError
 from selfrevision.prompts import get_prompt
 from tests.fakes.scripted_engine import ScriptedCall, ScriptedEngine
 
@@ -370,6 +371,10 @@ def test_to_row_is_flat_and_the_trace_is_json():
     assert row["n_calls"] == 7 and row["prompt_tokens"] > 0 and row["completion_tokens"] > 0
     assert json.loads(row["flags"]) == {"verify_unparsed": 1}
     assert row["improved"] is True and row["error"] is None
+    # The bytes written are those of every step's fields in declaration order (as before the
+    # row lost its deep copy): key order included, so old and new shards compare equal.
+    steps = run_one(ScriptedEngine(script(verify=["", "yes"]))).trace
+    assert row["trace"] == json.dumps([dataclasses.asdict(s) for s in steps], ensure_ascii=False)
 
 
 @pytest.mark.parametrize(("overrides", "message"), [

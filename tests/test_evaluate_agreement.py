@@ -8,18 +8,13 @@ import json
 import pandas as pd
 import pytest
 
-from selfrevision.config import ConfigError
-from selfrevision.evaluate.agreement import (
-    agreement_report,
-    brennan_prediger,
-    cohen_kappa,
-    full_consensus,
-    load_raters,
-)
+from pipelines.evaluate_job import run_evaluation
+from selfrevision.errors import ConfigError
+from selfrevision.evaluate.agreement import agreement_report, load_raters
 from selfrevision.evaluate.config import EvaluateConfig
 from selfrevision.evaluate.judge import CRITERIA
-from selfrevision.evaluate.suites import run_evaluation
 from selfrevision.runtime import run_job
+from selfrevision.stats import brennan_prediger, cohen_kappa, full_consensus
 
 X = dict(enumerate(["A", "A", "B", "Tie", "A", "B"]))
 Y = dict(enumerate(["A", "B", "B", "Tie", "B", "A"]))

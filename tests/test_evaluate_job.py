@@ -12,12 +12,14 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+import yaml
 from PIL import Image
 
+from pipelines.evaluate_job import run_evaluation
 from selfrevision.evaluate.config import EvaluateConfig
-from selfrevision.evaluate.suites import run_evaluation
 from selfrevision.io import ShardWriter, write_json_atomic
-from selfrevision.runtime import REPO_ROOT, run_job
+from selfrevision.paths import REPO_ROOT
+from selfrevision.runtime import run_job
 from tests.fakes.openai_server import FakeOpenAIServer, RecordedRequest
 from tests.test_evaluate_judge import judge_reply
 
@@ -93,8 +95,8 @@ def test_job_entry_judges_a_distill_run_writes_the_tables_and_reuses_the_cache(
         args = [
             f"input={run}",
             f"output_dir={out}",
-            f"judge.base_url={server.base_url}",
-            f"judge.api_key_env={KEY_ENV}",
+            f"judge.model.openai.base_url={server.base_url}",
+            f"judge.model.openai.api_key_env={KEY_ENV}",
         ]
         first = subprocess.run(  # W&B stays at its default, offline
             [sys.executable, "jobs/evaluate.py", *args, "run_name=first"],
@@ -182,8 +184,8 @@ def test_two_datasets_generated_and_checkpoint_plans_and_rubric_scores(tmp_path,
             "wandb.mode=disabled",
             "absolute=true",
             "chart=true",
-            f"judge.base_url={server.base_url}",
-            f"judge.api_key_env={KEY_ENV}",
+            f"judge.model.openai.base_url={server.base_url}",
+            f"judge.model.openai.api_key_env={KEY_ENV}",
             f"datasets=[{{name: Places, input: '{places}'}}, {{name: Simulation, input: '{sim}'}}]",
             f"sources={{gpt4o: {{kind: generate, label: GPT-4o, model: {{path: gpt-4o, engine: openai, "
             f"openai: {openai}}}}}, sft: {{kind: checkpoint, label: SFT, model: {{path: '{checkpoint}', "
@@ -232,6 +234,28 @@ def test_two_datasets_generated_and_checkpoint_plans_and_rubric_scores(tmp_path,
     absolute = pd.read_csv(out / "a" / "absolute.csv")
     assert set(absolute["mean"]) == {4.0, 5.0, 3.0}  # "4/5" reads as 4
     assert (out / "a" / "imp.png").is_file() and (out / "a" / "absolute.md").is_file()
+
+
+@pytest.mark.timeout(90)
+def test_the_judge_takes_every_engine_knob_and_keeps_its_cache_identity(tmp_path, monkeypatch):
+    """``judge.model`` is a model like any other: knobs the judge had no key for (the image format,
+    backoff) reach its engine, ``judge.model=NAME`` sets only the path, and the cache identity
+    stays the path as before."""
+    run = make_distill_run(tmp_path / "distill", n=2)
+    monkeypatch.setenv(KEY_ENV, KEY)
+    with FakeOpenAIServer(responder=responder) as server:
+        argv = [f"input={run}", f"output_dir={tmp_path / 'out'}", "run_name=png", "wandb.mode=disabled",
+                "judge.model=my-judge", f"judge.model.openai.base_url={server.base_url}",
+                f"judge.model.openai.api_key_env={KEY_ENV}", "judge.model.openai.image_format=png",
+                "judge.model.openai.backoff_initial_s=0"]
+        assert run_job("evaluate", EvaluateConfig, run_evaluation, argv) == 0
+    assert len(server.requests) == 4  # both pairs, both orders
+    assert {r.json["model"] for r in server.requests} == {"my-judge"}
+    assert {mime for r in server.requests for mime, _ in r.images()} == {"image/png"}
+    ratings = pd.read_csv(tmp_path / "out" / "png" / "ratings.csv")
+    assert set(ratings["rater"]) == {"my-judge/png"}
+    resolved = yaml.safe_load((tmp_path / "out" / "png" / "config.yaml").read_text())
+    assert resolved["judge"]["model"]["batch_size"] == 64  # the shorthand kept the judge's other settings
 
 
 @pytest.mark.parametrize(

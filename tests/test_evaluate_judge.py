@@ -9,8 +9,8 @@ import pytest
 from PIL import Image
 
 from selfrevision.engines import SamplingParams
+from selfrevision.engines.asker import Asker, known_values
 from selfrevision.evaluate.cache import RecordCache
-from selfrevision.evaluate.calls import Asker
 from selfrevision.evaluate.config import JudgeConfig
 from selfrevision.evaluate.judge import (
     CRITERIA,
@@ -81,12 +81,13 @@ def make_judge(
     cache = RecordCache(None) if cache is None else cache
     asker = Asker(
         lambda: engine,
-        cache,
-        images.load,
         SamplingParams(0.0, max_tokens=500),
-        SamplingParams(0.7, max_tokens=500),
-        parse_retries=parse_retries,
-        batch_size=3,
+        retries=parse_retries,
+        retry_temperature=0.7,
+        rank=known_values,
+        cache=cache,
+        load_image=images.load,
+        concurrency=3,
     )
     return PairwiseJudge(asker, get_prompt("judge_pairwise"), "scripted-judge", orders, seed)
 
@@ -215,25 +216,21 @@ def test_cache_hits_cost_no_call_and_an_added_pair_pays_only_for_itself(examples
 
 def test_unparseable_replies_are_retried_a_bounded_number_of_times_then_counted(examples, tmp_path):
     images, exs = examples
-    # both orders go out in one batch, then their retries: order 1 parses on its retry, order 2 never does
+    # per order (Plan A, Plan B), the replies its attempts get: order 1 parses on its retry, order 2 never does
     replies = {
-        "judge_pairwise": [
-            "I think plan A is nicer.",
-            "{}",
-            judge_reply_for(LONG, SHORT),
-            "no idea",
-            "still no JSON",
-        ]
+        (LONG, SHORT): ["I think plan A is nicer.", judge_reply_for(LONG, SHORT)],
+        (SHORT, LONG): ["{}", "no idea", "still no JSON"],
     }
-    engine = ScriptedEngine(replies)
+    engine = ScriptedEngine(lambda call: replies[plans_in(call.prompt)].pop(0))
     [verdict] = make_judge(images, engine, RecordCache(str(tmp_path / "c")), parse_retries=2).judge(
         [PairTask(exs[0], LONG, SHORT)]
     )
-    assert len(engine.calls) == 5  # order 1: 1 + 1 retry; order 2: 1 + 2 retries
-    assert [c.sampling.temperature for c in engine.calls] == [0.0, 0.0, 0.7, 0.7, 0.7]
-    assert (
-        len({c.sampling.seed for c in engine.calls if c.sampling.temperature}) == 2
-    )  # fresh seeds per retry
+    assert len(engine.calls) == 5 and not any(replies.values())  # order 1: 1 + 1 retry; order 2: 1 + 2 retries
+    per_order = {order: [c.sampling for c in engine.calls if plans_in(c.prompt) == order] for order in replies}
+    assert [s.temperature for s in per_order[(LONG, SHORT)]] == [0.0, 0.7]
+    assert [s.temperature for s in per_order[(SHORT, LONG)]] == [0.0, 0.7, 0.7]
+    retry_seeds = [c.sampling.seed for c in engine.calls if c.sampling.temperature]
+    assert None not in retry_seeds and len(set(retry_seeds)) == 3  # a fresh seed per retry of each question
     assert set(verdict.outcomes.values()) == {"unparsed"}
     assert [o["ok"] for o in verdict.orders] == [True, False]
     # the judgment that never parsed is stored too: a rerun does not pay for it again
@@ -274,13 +271,13 @@ def test_rubric_scores_each_plan_with_numbered_steps(examples):
             )
         }
     )
-    asker = Asker(lambda: engine, RecordCache(None), images.load, SamplingParams())
+    asker = Asker(engine, SamplingParams(), cache=RecordCache(None), load_image=images.load)
     answers = RubricJudge(asker, get_prompt("judge_rubric"), "scripted-judge").score(
         [RubricTask(exs[0], LONG), RubricTask(exs[1], SHORT)]
     )
-    assert [a.values["Overall"] for a in answers] == [4.0, 1.0]
+    assert [a.value["Overall"] for a in answers] == [4.0, 1.0]
     assert '"high_level_plan": ["1. Walk to the table", "2. Pick up the red cup"' in engine.calls[0].prompt
-    assert set(answers[0].values) == set(CRITERIA)
+    assert set(answers[0].value) == set(CRITERIA)
 
 
 # --- judge.parsing: reference (the published judge's reading) ------------------------------
@@ -305,7 +302,17 @@ def test_reference_cleanup_of_plans_before_judging():
     assert clean_plan_reference("<plan></plan>") == ""
 
 
+def test_the_judge_is_a_model_config_with_the_old_defaults_and_cache_identity():
+    judge = JudgeConfig()
+    assert (judge.model.path, judge.model.engine, judge.model.batch_size, judge.model.openai.max_concurrency,
+            judge.model.openai.timeout_s, judge.model.openai.max_retries) == ("gpt-4o", "openai", 64, 8, 120.0, 6)
+    # the cache identity is what it was with the flat keys: the name, else the model's path
+    assert judge.judge_id == "gpt-4o"
+    assert JudgeConfig(model={"path": "Qwen/Qwen2.5-VL-3B-Instruct"}).judge_id == "Qwen/Qwen2.5-VL-3B-Instruct"
+    assert JudgeConfig(model={"path": "/ckpt/judge"}, name="judge-v2").judge_id == "judge-v2"
+
+
 def test_a_judge_temperature_left_to_the_api_needs_the_openai_engine():
     assert JudgeConfig(temperature=None).temperature is None
     with pytest.raises(ValueError, match="temperature: null"):
-        JudgeConfig(engine="transformers", temperature=None)
+        JudgeConfig(model={"path": "tiny:qwen2_5_vl", "engine": "transformers"}, temperature=None)

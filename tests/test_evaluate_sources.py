@@ -9,7 +9,8 @@ import shutil
 import pytest
 from PIL import Image
 
-from selfrevision.config import ConfigError, ModelConfig
+from selfrevision.config import ModelConfig
+from selfrevision.errors import ConfigError
 from selfrevision.evaluate import sources
 from selfrevision.evaluate.cache import RecordCache
 from selfrevision.evaluate.config import CheckpointSource, DatasetConfig, DistillSource

@@ -186,7 +186,7 @@ def test_a_dedup_killed_between_write_and_rename_leaves_only_a_temporary(tmp_pat
 
 
 def test_s3_attempts_come_from_aws_max_attempts(monkeypatch):
-    from selfrevision.config.errors import ConfigError
+    from selfrevision.errors import ConfigError
     from selfrevision.io.filesystems import resolve_filesystem
 
     monkeypatch.setenv("AWS_MAX_ATTEMPTS", "0")

@@ -73,7 +73,8 @@ def test_sharded_index_and_stream_copy_use_the_same_names(tmp_path):
 def test_export_writes_the_published_layout(tiny_gemma_path, tmp_path):
     from ray.train import Checkpoint
 
-    from selfrevision.train.checkpoint import HF_SUBDIR, METADATA_FILE, export_hf_checkpoint
+    from selfrevision.train.checkpoint import HF_SUBDIR, export_hf_checkpoint
+    from selfrevision.train.records import METADATA_FILE
 
     # A Ray Train checkpoint whose weights transformers 5 wrote (flat vision tower) and resume state.
     folder = tmp_path / "ckpt" / HF_SUBDIR

@@ -7,9 +7,9 @@ import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 
-from selfrevision.config import ConfigError
 from selfrevision.data.images import ImageError, decode_image, fit_to_budget, load_image
-from selfrevision.data.pairs import read_pairs_csv, read_pairs_folder
+from selfrevision.data.inputs import read_pairs_csv, read_pairs_folder
+from selfrevision.errors import ConfigError
 from selfrevision.io import ShardWriter, deduplicate_shards, list_shards, read_shards, scan_done_ids
 
 

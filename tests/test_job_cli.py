@@ -25,18 +25,19 @@ REPO = Path(__file__).resolve().parents[1]
 def _job(name: str):
     """(schema, driver) of a job, as its entry script wires them."""
     if name == "distill":
-        from pipelines.distill_job import DistillConfig, run_distill
+        from pipelines.distill_job import run_distill
+        from selfrevision.distill.config import DistillConfig
         return DistillConfig, run_distill
     if name == "prepare":
         from pipelines.prepare_job import run_prepare
         from selfrevision.prepare.config import PrepareConfig
         return PrepareConfig, run_prepare
     if name == "train":
-        from pipelines.train import run_train
+        from pipelines.train_job import run_train
         from selfrevision.train.config import TrainConfig
         return TrainConfig, run_train
+    from pipelines.evaluate_job import run_evaluation
     from selfrevision.evaluate.config import EvaluateConfig
-    from selfrevision.evaluate.suites import run_evaluation
     return EvaluateConfig, run_evaluation
 
 
@@ -111,9 +112,11 @@ def test_help_for_an_unknown_section_is_one_line_exit_2(capsys):
 
 
 def test_evaluate_help_section_is_not_a_suite_name(capsys):
-    from jobs.evaluate import main
+    from pipelines.evaluate_job import run_evaluation, suite_shorthand
+    from selfrevision.evaluate.config import EvaluateConfig
 
-    assert main(["--help", "judge"]) == 0
+    assert suite_shorthand(["agreement", "--help", "judge"]) == ["suite=agreement", "--help", "judge"]
+    assert run_job("evaluate", EvaluateConfig, run_evaluation, suite_shorthand(["--help", "judge"])) == 0
     out = capsys.readouterr().out
     sections = [line.split("]")[0] + "]" for line in out.splitlines() if line.startswith("[")]
     assert sections[0] == "[judge]" and all(s.startswith("[judge") for s in sections)
@@ -172,7 +175,7 @@ def test_an_output_folder_that_cannot_be_written_names_the_key(tmp_path, capsys,
 
 
 def test_a_local_openai_server_needs_no_key(tmp_path, no_ray):
-    from pipelines.distill_job import DistillConfig
+    from selfrevision.distill.config import DistillConfig
     from selfrevision.preflight import preflight
 
     preflight(DistillConfig(output_dir=str(tmp_path), engine="openai", model="m",
@@ -197,20 +200,20 @@ def test_prepare_checks_only_the_models_it_calls(tmp_path, no_ray):
 
 def test_train_with_a_missing_checkpoint(tmp_path, capsys, no_ray):
     _fails_in_one_line("train", [f"output_dir={tmp_path}", "model=./no-such-model", f"input={tmp_path}"], capsys,
-                       "models.0.path: './no-such-model'")
+                       "model.path: './no-such-model'")
 
 
 def test_evaluate_judge_key_and_inputs(tmp_path, capsys, no_ray):
     run = tmp_path / "distill-run"
     run.mkdir()
     _fails_in_one_line("evaluate", [f"output_dir={tmp_path / 'out'}", f"input={run}"], capsys,
-                       "judge.api_key_env: the openai engine at https://api.openai.com/v1")
-    _fails_in_one_line("evaluate", [f"output_dir={tmp_path / 'out'}", "judge.engine=transformers",
+                       "judge.model.openai.api_key_env: the openai engine at https://api.openai.com/v1")
+    _fails_in_one_line("evaluate", [f"output_dir={tmp_path / 'out'}", "judge.model.engine=transformers",
                                     "judge.model=tiny:qwen2_5_vl", "datasets=[{name: a, input: /no/such/run}]"],
                        capsys, "datasets.a.input: '/no/such/run' does not exist")
-    _fails_in_one_line("evaluate", [f"output_dir={tmp_path / 'out'}", f"input={run}", "judge.engine=transformers",
-                                    "judge.model=./no-such-judge"],
-                       capsys, "judge.model: './no-such-judge' is not a model folder")
+    _fails_in_one_line("evaluate", [f"output_dir={tmp_path / 'out'}", f"input={run}",
+                                    "judge.model.engine=transformers", "judge.model.path=./no-such-judge"],
+                       capsys, "judge.model.path: './no-such-judge' is not a model folder")
 
 
 def test_agreement_suite_needs_no_judge(tmp_path, no_ray):
@@ -227,8 +230,8 @@ def test_agreement_suite_needs_no_judge(tmp_path, no_ray):
 def test_cluster_wait_is_bounded_and_names_the_key(monkeypatch):
     import ray
 
-    from pipelines.distill_job import DistillConfig
-    from selfrevision.config.errors import ConfigError
+    from selfrevision.distill.config import DistillConfig
+    from selfrevision.errors import ConfigError
     from selfrevision.preflight import wait_for_resources
 
     cpu_node = [{"Alive": True, "Resources": {"CPU": 8.0}}]

@@ -19,17 +19,19 @@ import pytest
 import yaml
 from PIL import Image
 
-from pipelines.distill_job import DistillConfig, run_distill
+from pipelines.distill_job import run_distill
+from pipelines.evaluate_job import run_evaluation
 from pipelines.prepare_job import run_prepare
-from pipelines.train import run_train
+from pipelines.train_job import run_train
 from selfrevision.config import load_config
 from selfrevision.distill import LoopExample, run_examples_lockstep
+from selfrevision.distill.config import DistillConfig
 from selfrevision.evaluate.config import EvaluateConfig
-from selfrevision.evaluate.suites import run_evaluation
 from selfrevision.io import read_shards
+from selfrevision.paths import REPO_ROOT
 from selfrevision.prepare.config import PrepareConfig
 from selfrevision.prompts import get_prompt
-from selfrevision.runtime import REPO_ROOT, run_job
+from selfrevision.runtime import run_job
 from selfrevision.sim.config import SceneSpec
 from selfrevision.sim.scenes import build_cases
 from selfrevision.train.config import TrainConfig
@@ -200,7 +202,7 @@ def test_distill_then_train_presets_run_at_limit_2(ray_local, pairs, tmp_path):
         assert [s["stage"] for s in trace[:5]] == ["initial_plan"] * 5 and trace[5]["stage"] == "critique"
 
     train = [f"config={PAPER / 'train.yaml'}", f"input={out / 'd'}", "limit=2", f"output_dir={out}", "run_name=t",
-             "wandb.mode=disabled", "models=[{name: tiny, path: 'tiny:qwen2_5_vl'}]", "data.dev_size=1",
+             "wandb.mode=disabled", "model={name: tiny, path: 'tiny:qwen2_5_vl'}", "data.dev_size=1",
              "optim.max_steps=1", "optim.learning_rates=[1.0e-5]", "optim.gradient_checkpointing=false",
              "scaling.use_gpu=false", "scaling.cpus_per_worker=0.5"]
     assert run_job("train", TrainConfig, run_train, train) == 0
@@ -225,7 +227,8 @@ def test_evaluate_preset_judges_as_the_published_judge(tmp_path, monkeypatch):
     with FakeOpenAIServer(responder=judge_reply) as server:
         args = [f"config={PAPER / 'evaluate.yaml'}", f"datasets.0.input={run}",
                 f"output_dir={tmp_path / 'out'}", "run_name=e", "wandb.mode=disabled",
-                f"judge.base_url={server.base_url}", "judge.api_key_env=SELFREVISION_TEST_JUDGE_KEY"]
+                f"judge.model.openai.base_url={server.base_url}",
+                "judge.model.openai.api_key_env=SELFREVISION_TEST_JUDGE_KEY"]
         assert run_job("evaluate", EvaluateConfig, run_evaluation, args) == 0
     # e0-e2, e5, e6 judged in one order each; e3's plans are identical (a tie, no call); e4 failed
     assert len(server.requests) == 5

@@ -2,7 +2,7 @@
 
 import pytest
 
-from selfrevision.config import ConfigError
+from selfrevision.errors import ConfigError
 from selfrevision.prompts import (
     PROMPTS,
     get_prompt,

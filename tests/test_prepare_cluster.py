@@ -21,9 +21,10 @@ from pathlib import Path
 import pytest
 import ray
 
-from selfrevision.data.pairs import PAIR_COLUMNS, read_pairs
+from selfrevision.data.inputs import read_pairs
+from selfrevision.data.pairs import PAIR_COLUMNS
 from selfrevision.io import read_shards
-from selfrevision.runtime import REPO_ROOT
+from selfrevision.paths import REPO_ROOT
 from tests.fakes.openai_server import FakeOpenAIServer
 from tests.fixtures import prepare_data as data
 from tests.fixtures.prepare_replies import PaperFormatServer

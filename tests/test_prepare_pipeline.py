@@ -17,7 +17,8 @@ import pytest
 from PIL import Image
 
 from pipelines.prepare_job import run_prepare
-from selfrevision.data.pairs import PAIR_COLUMNS, read_pairs
+from selfrevision.data.inputs import read_pairs
+from selfrevision.data.pairs import PAIR_COLUMNS
 from selfrevision.io import list_shards, read_shards
 from selfrevision.prepare.config import PrepareConfig
 from selfrevision.runtime import run_job
@@ -269,7 +270,7 @@ def test_tiny_model_filter_records_unparseable_replies_as_errors(ray_local, tiny
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_benchmark_suite_at_a_tiny_scale(ray_local):
-    from selfrevision.benchmarks import prepare
+    from benchmarks import prepare
 
     report = prepare.run(scale=0.01, reps=1)
     assert list(report["sizes"]) == ["10", "100"]

@@ -8,13 +8,15 @@ import json
 import pytest
 from PIL import Image
 
-from selfrevision.config import ConfigError, load_config
-from selfrevision.prepare.calls import ask
+from pipelines.prepare import stage_asker
+from selfrevision.config import load_config
+from selfrevision.engines.asker import Query
+from selfrevision.errors import ConfigError
+from selfrevision.paths import REPO_ROOT
 from selfrevision.prepare.config import FilterConfig, GoalsConfig, PrepareConfig
-from selfrevision.prepare.filter import decide, parse_filter_reply
+from selfrevision.prepare.filter import apply_keep_if, parse_filter_reply
 from selfrevision.prepare.goals import goal_pair_id, parse_goals
 from selfrevision.prompts import get_prompt
-from selfrevision.runtime import REPO_ROOT
 from tests.fakes.scripted_engine import ScriptedEngine
 
 RULE = FilterConfig().keep_if
@@ -46,20 +48,20 @@ GOALS = {
 def test_filter_replies_the_paper_format_allows(reply):
     parsed = parse_filter_reply(reply, RULE)
     assert parsed.ok
-    assert decide(parsed.value, RULE).keep
+    assert apply_keep_if(parsed.value, RULE).keep
 
 
 def test_filter_decision_rule_is_the_published_one_and_configurable():
     zoomed = {**KEEP, "zoomed-in": "somewhat zoomed-in"}
-    assert decide(zoomed, RULE).reasons == [
+    assert apply_keep_if(zoomed, RULE).reasons == [
         "zoomed-in=somewhat zoomed-in"
     ]  # decision says keep; the rule does not
-    assert decide({**KEEP, "decision": "filter"}, RULE).reasons == ["decision=filter"]
-    assert decide({**KEEP, "blurry": "blurry"}, RULE).keep  # the published rule ignores the other fields
+    assert apply_keep_if({**KEEP, "decision": "filter"}, RULE).reasons == ["decision=filter"]
+    assert apply_keep_if({**KEEP, "blurry": "blurry"}, RULE).keep  # the published rule ignores the other fields
     strict = {"decision": ["keep"], "zoomed-in": ["ok"], "blurry": ["ok"]}
-    assert decide({**KEEP, "blurry": "blurry"}, strict).reasons == ["blurry=blurry"]
+    assert apply_keep_if({**KEEP, "blurry": "blurry"}, strict).reasons == ["blurry=blurry"]
     lenient = {"decision": ["keep"]}
-    assert decide(zoomed, lenient).keep
+    assert apply_keep_if(zoomed, lenient).keep
 
 
 def test_unusable_filter_replies_fail_to_parse():
@@ -116,11 +118,12 @@ def test_ask_retries_only_failed_replies_each_image_on_its_own_with_fresh_sampli
     images = [(f"img{i}", Image.new("RGB", (32, 32), (i * 40, 0, 0))) for i in range(3)]
     cfg = FilterConfig(retries=2, temperature=0.0, retry_temperature=0.9)
 
+    asker = stage_asker(engine, cfg, seed=0)
+
     async def ask_all():
         prompt = get_prompt("image_filter").render()
         return await asyncio.gather(*(
-            ask(engine, ident, image, prompt, cfg, lambda text: parse_filter_reply(text, RULE), seed=0,
-                stage="filter")
+            asker.answer(Query(f"filter/{ident}", prompt, ident, image), lambda text: parse_filter_reply(text, RULE))
             for ident, image in images
         ))
 
@@ -145,17 +148,10 @@ def test_ask_retries_failed_requests_and_reports_the_engine_error():
             ]
         }
     )
-    outcome = asyncio.run(ask(
-        engine,
-        "img",
-        Image.new("RGB", (32, 32)),
-        get_prompt("goal_generation").render(),
-        GoalsConfig(retries=1),
-        lambda text: parse_goals(text, 3),
-        seed=0,
-        stage="goals",
-    ))
-    assert outcome.engine_error == "HTTP 400: bad image" and outcome.attempts == 2
+    query = Query("goals/img", get_prompt("goal_generation").render(), "img", Image.new("RGB", (32, 32)))
+    asker = stage_asker(engine, GoalsConfig(retries=1), seed=0)
+    outcome = asyncio.run(asker.answer(query, lambda text: parse_goals(text, 3)))
+    assert outcome.error == "HTTP 400: bad image" and outcome.attempts == 2 and not outcome.ok
 
 
 def test_config_checks_stage_models_and_prompts():

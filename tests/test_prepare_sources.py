@@ -8,11 +8,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from selfrevision.config import ConfigError, load_config
+from selfrevision.config import load_config
+from selfrevision.errors import ConfigError
+from selfrevision.paths import REPO_ROOT
 from selfrevision.prepare.config import PrepareConfig, SelectConfig
 from selfrevision.prepare.select import load_paper_categories, select_images, wanted_categories
 from selfrevision.prepare.sources import image_id, list_candidates, open_input
-from selfrevision.runtime import REPO_ROOT
 from tests.fixtures.prepare_data import encode, places365_tree, scene
 
 CONF = REPO_ROOT / "conf"

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from selfrevision.data import reference
-from selfrevision.data.pairs import read_pairs_csv
+from selfrevision.data.inputs import read_pairs_csv
 
 REPO = Path(__file__).resolve().parents[1]
 

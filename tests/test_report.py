@@ -27,10 +27,10 @@ import pyarrow.fs as pafs
 import pytest
 from PIL import Image
 
-from pipelines.distill import SHARD_SCHEMA
+from pipelines.evaluate_job import run_evaluation
 from selfrevision.distill import LoopConfig, LoopExample, run_examples
+from selfrevision.distill.records import SHARD_SCHEMA
 from selfrevision.evaluate.config import EvaluateConfig
-from selfrevision.evaluate.suites import run_evaluation
 from selfrevision.io import ShardWriter, write_json_atomic, write_text_atomic
 from selfrevision.prepare.records import DECISION_SCHEMA, PAIR_SCHEMA
 from selfrevision.report import page, write_report
@@ -215,7 +215,7 @@ def test_the_browser_checks_can_fail(tmp_path, browser):
 def test_the_reports_read_columns_the_jobs_write():
     """A report reads the columns it names that a shard has (older runs lack some), so a column
     renamed in a job's schema would vanish from its report silently; this keeps the names in step."""
-    from selfrevision.evaluate.suites import JUDGMENT_COLUMNS
+    from selfrevision.evaluate.records import JUDGMENT_COLUMNS
     from selfrevision.report import distill, evaluate, prepare
 
     assert set(distill.COLUMNS) <= set(SHARD_SCHEMA.names)
@@ -466,7 +466,7 @@ def test_evaluate_report_from_the_job_table1_intervals_and_judgments(tmp_path, m
     with FakeOpenAIServer(responder=responder) as server:
         code = run_job("evaluate", EvaluateConfig, run_evaluation,
                        [f"input={run}", f"output_dir={tmp_path / 'out'}", "run_name=judge", "wandb.mode=disabled",
-                        f"judge.base_url={server.base_url}", f"judge.api_key_env={KEY_ENV}"])
+                        f"judge.model.openai.base_url={server.base_url}", f"judge.model.openai.api_key_env={KEY_ENV}"])
     assert code == 0
     report = tmp_path / "out" / "judge" / "report.html"
     html = report.read_text()
@@ -488,8 +488,9 @@ def test_evaluate_report_from_the_job_table1_intervals_and_judgments(tmp_path, m
 @needs_chromium
 @pytest.mark.timeout(240)
 def test_embodied_report_and_gallery_share_the_page(tmp_path, browser):
+    from selfrevision.report.embodied import write_gallery
     from selfrevision.sim.evaluation import run_cases
-    from selfrevision.sim.report import write_block_table, write_gallery
+    from selfrevision.sim.report import write_block_table, write_label_sheet
     from selfrevision.sim.scenes import build_cases
     from tests.fixtures.sim import FIXTURES, fast_config
 
@@ -500,6 +501,7 @@ def test_embodied_report_and_gallery_share_the_page(tmp_path, browser):
     records = run_cases(cases, [plan] * len(cases), config, out, model="fixture", method="p0")
     write_block_table(records, out)
     write_gallery(records, out)
+    write_label_sheet(records, out)
     write_text_atomic(out / "cases.jsonl", "".join(json.dumps(r, default=str) + "\n" for r in records))
     write_json_atomic(out / "summary.json", {"job": "evaluate", "suite": "embodied", "status": "ok",
                                              "cases": len(records), "executor": "block"})

@@ -8,7 +8,8 @@ from collections import Counter
 
 import pytest
 
-from selfrevision.config import ConfigError
+from selfrevision.errors import ConfigError
+from selfrevision.report.embodied import write_gallery
 from selfrevision.sim.block_plans import reference_plan, scramble_plan
 from selfrevision.sim.evaluation import render_initial_images, run_cases
 from selfrevision.sim.report import (
@@ -16,7 +17,7 @@ from selfrevision.sim.report import (
     read_human_labels,
     write_agreement,
     write_block_table,
-    write_gallery,
+    write_label_sheet,
 )
 from selfrevision.sim.scenes import build_cases
 from tests.fixtures.sim import FIXTURES, fast_config
@@ -85,9 +86,8 @@ def test_block_table_in_the_papers_layout(tmp_path):
 
 def test_gallery_labels_and_agreement(tmp_path):
     records = _records(6, "p0", 2, 4)
-    paths = write_gallery(records, tmp_path)
-    assert "m/p0/s6_0/x" in paths["gallery"].read_text()
-    sheet = paths["labels"].read_text().splitlines()
+    assert "m/p0/s6_0/x" in write_gallery(records, tmp_path).read_text()
+    sheet = write_label_sheet(records, tmp_path).read_text().splitlines()
     assert sheet[0] == "key,goal,auto_success,human_label,notes" and len(sheet) == 5
     labels_csv = tmp_path / "human.csv"
     labels_csv.write_text("key,human_label,rater\nm/p0/s6_0/x,yes,a\nm/p0/s6_1/x,0,a\nm/p0/s6_2/x,success,b\n"

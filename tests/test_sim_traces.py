@@ -20,7 +20,7 @@ from selfrevision.sim.traces import (
     ground_truth_path,
     parse_path,
     parse_step,
-    predict_paths,
+    predict_block_paths,
     prepare_trace_steps,
     release_region,
     score_path,
@@ -106,7 +106,7 @@ def test_paths_come_from_any_engine(tmp_path):
     steps = prepare_trace_steps([case], [(FIXTURES / "x_plan_blocks6_0.txt").read_text()], config, tmp_path)
     answers = {s["text"]: s["ground_truth"] for s in steps}
     engine = CannedEngine(lambda prompt: next(a for t, a in answers.items() if f"<quest>{t}</quest>" in prompt))
-    paths = predict_paths(engine, steps, tmp_path, config.traces)
+    paths = predict_block_paths(engine, steps, tmp_path, config.traces)
     assert len(engine.requests) == len(steps) == 6
     part = engine.requests[0].messages[0]["content"][0]
     assert part["type"] == "image" and part["image"].size == (96, 72)

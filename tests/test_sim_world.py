@@ -105,7 +105,7 @@ def test_primitives_refuse_unknown_blocks_and_off_mat_targets(world):
 
 
 def test_conf_file_holds_the_schema_defaults_and_takes_overrides():
-    from selfrevision.config import ConfigError
+    from selfrevision.errors import ConfigError
     from selfrevision.sim.config import load_embodied_config
 
     assert load_embodied_config() == EmbodiedConfig()

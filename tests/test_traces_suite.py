@@ -15,8 +15,8 @@ import pandas as pd
 import pytest
 from PIL import Image
 
+from pipelines.evaluate_job import run_evaluation
 from selfrevision.evaluate.config import EvaluateConfig
-from selfrevision.evaluate.suites import run_evaluation
 from selfrevision.prompts import get_prompt
 from selfrevision.runtime import run_job
 from tests.fakes.openai_server import FakeOpenAIServer, RecordedRequest, chat_completion

@@ -11,11 +11,12 @@ import torch
 from PIL import Image
 from transformers import AutoProcessor
 
-from selfrevision.config import ConfigError, load_config
+from selfrevision.config import load_config
+from selfrevision.errors import ConfigError
 from selfrevision.io import ShardWriter
+from selfrevision.paths import REPO_ROOT
 from selfrevision.prompts import get_prompt
-from selfrevision.runtime import REPO_ROOT
-from selfrevision.train.checkpoint import METADATA_FILE, export_hf_checkpoint
+from selfrevision.train.checkpoint import export_hf_checkpoint
 from selfrevision.train.config import TrainConfig
 from selfrevision.train.data import (
     IGNORE_INDEX,
@@ -26,6 +27,7 @@ from selfrevision.train.data import (
     select_rows,
     split_dev,
 )
+from selfrevision.train.records import METADATA_FILE
 
 COLOURS = {"red": (220, 40, 40), "blue": (40, 90, 220), "green": (50, 170, 70), "yellow": (240, 220, 40),
            "purple": (140, 60, 190), "orange": (245, 140, 30), "pink": (240, 130, 180), "brown": (130, 80, 40)}
@@ -211,7 +213,7 @@ def test_freezing_the_vision_tower_leaves_the_language_model_trainable(family, r
 
 
 def test_the_job_exits_2_on_bad_input_before_starting_ray(tmp_path):
-    from pipelines.train import run_train
+    from pipelines.train_job import run_train
     from selfrevision.runtime import run_job
 
     summary = tmp_path / "runs" / "bad" / "summary.json"
@@ -229,7 +231,7 @@ def test_the_job_exits_2_on_bad_input_before_starting_ray(tmp_path):
 def test_an_object_store_output_dir_is_refused_with_its_key(capsys):
     # Training writes local files (Ray Train's staging, the export); its checkpoints take
     # checkpoint.storage_path=s3://... instead.
-    from pipelines.train import run_train
+    from pipelines.train_job import run_train
     from selfrevision.runtime import run_job
 
     assert run_job("train", TrainConfig, run_train, argv=["output_dir=s3://bucket/runs"]) == 2

@@ -24,12 +24,13 @@ import torch
 from safetensors.torch import load_file
 from test_train_data import COLOURS, write_distill_run
 
-from pipelines.train import run_train
+from pipelines.train_job import run_train
 from selfrevision.config import ModelConfig, load_config
 from selfrevision.engines import ChatRequest, SamplingParams, build_engine, image_part, user_message
-from selfrevision.runtime import REPO_ROOT, conf_dir, run_job
-from selfrevision.train.checkpoint import read_metadata
+from selfrevision.paths import REPO_ROOT, conf_dir
+from selfrevision.runtime import run_job
 from selfrevision.train.config import TrainConfig
+from selfrevision.train.records import read_metadata
 from tests.support.jobs import run_job_process
 from tests.support.wandb_records import records
 
@@ -210,7 +211,7 @@ def test_plain_ddp_from_the_command_line_builds_a_tiny_model_once_and_exports_on
     cache: the driver builds ``tiny:qwen2_5_vl`` before the workers start (a rank-1 worker cannot: it
     saves nothing once torch.distributed is up)."""
     run = write_distill_run(tmp_path / "distill")
-    args = [f"input={run}", "models.0.path=tiny:qwen2_5_vl", f"output_dir={tmp_path / 'runs'}", "run_name=ddp",
+    args = [f"input={run}", "model.path=tiny:qwen2_5_vl", f"output_dir={tmp_path / 'runs'}", "run_name=ddp",
             *FAST, "optim.deepspeed=null", "optim.max_steps=4", "optim.eval_steps=2", "ray.num_cpus=2"]
     done = run_job_process("train", *args, env={"SELFREVISION_CACHE": str(tmp_path / "empty-cache")}, timeout=280)
     assert done.returncode == 0, done.stderr[-3000:]

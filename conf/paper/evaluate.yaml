@@ -13,8 +13,7 @@ datasets:
   - {name: Places, input: runs/paper-distill}   # a run of conf/paper/distill.yaml on vlm_dev_100.csv
 comparisons: []          # every distill model's final plan against its own p0 (add best_of_n runs etc.)
 judge:
-  engine: openai
-  model: gpt-4o
+  model: {path: gpt-4o, engine: openai}
   prompt: judge_pairwise@authors-v1
   orders: single
   image_position: last

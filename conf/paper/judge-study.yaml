@@ -11,8 +11,7 @@ seed: 0
 datasets:
   - {name: Places, input: runs/paper-distill}
 judge:
-  engine: openai
-  model: gpt-4o
+  model: {path: gpt-4o, engine: openai}
   prompt: judge_pairwise@authors-v1
   orders: single
   image_position: last

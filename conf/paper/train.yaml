@@ -7,11 +7,11 @@
 #
 #   python jobs/train.py config=conf/paper/train.yaml input=runs/<conf/paper/distill.yaml run>
 input: null
-models:
-  - name: qwen2.5-vl-3b      # also the distill model folder read under input=
-    path: Qwen/Qwen2.5-VL-3B-Instruct
-    local:
-      max_pixels: 12845056   # qwen_vl_utils' default budget, as published
+model:
+  name: qwen2.5-vl-3b      # also the distill model folder read under input=
+  path: Qwen/Qwen2.5-VL-3B-Instruct
+  local:
+    max_pixels: 12845056   # qwen_vl_utils' default budget, as published
 data:
   system_prompt: system@authors-v1
 optim:

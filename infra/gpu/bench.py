@@ -1,6 +1,6 @@
 """GPU benchmark of inference: batched generation tokens/s and the distill loop on real-size models.
 
-Runs :func:`selfrevision.benchmarks.gpu.measure` for each size (random-weight Qwen2.5-VL at the
+Runs :func:`benchmarks.gpu.measure` for each size (random-weight Qwen2.5-VL at the
 published dimensions, bf16, built on the GPU on first use): generation tokens/s at batch 1 / 8 / 32
 with one image per row, and the distill loop's examples/s against the reference style (one
 example at a time, one sequence per call, the image re-encoded for every call). Prints one JSON
@@ -24,7 +24,7 @@ from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> int:
-    from selfrevision.benchmarks import gpu
+    from benchmarks import gpu
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", nargs="+", default=list(gpu.SIZES), help="3b, 7b (tiny: for --cpu)")
@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from selfrevision.benchmarks.harness import machine_info
+    from benchmarks.harness import machine_info
 
     if not torch.cuda.is_available() and not args.cpu:
         print("bench: no GPU here (pass --cpu for a dry run on the tiny model)", file=sys.stderr)

@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     from pipelines.train import deepspeed_config
     from selfrevision.config import load_config
     from selfrevision.models.tiny import build_tiny_model
-    from selfrevision.runtime import conf_dir
+    from selfrevision.paths import conf_dir
     from selfrevision.train.config import TrainConfig
     from selfrevision.train.data import load_splits
 

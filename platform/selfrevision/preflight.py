@@ -18,8 +18,9 @@ import time
 from pathlib import Path
 from urllib.parse import urlparse
 
-from selfrevision.config.errors import ConfigError
-from selfrevision.config.schema import JobConfig, ModelConfig, setting_key
+from selfrevision.config.schema import JobConfig, ModelConfig
+from selfrevision.engines.resources import ray_resources
+from selfrevision.errors import ConfigError
 from selfrevision.io.filesystems import is_remote, resolve_filesystem
 
 log = logging.getLogger("selfrevision")
@@ -41,7 +42,7 @@ def check_model(key: str, model: ModelConfig) -> None:
         env = model.openai.api_key_env
         if not os.environ.get(env) and not _is_loopback(model.openai.base_url):
             raise ConfigError(
-                f"{setting_key(key, 'openai.api_key_env')}: the openai engine at {model.openai.base_url} needs an "
+                f"{key}.openai.api_key_env: the openai engine at {model.openai.base_url} needs an "
                 f"API key in the environment variable {env}, which is not set (export {env}=...)")
         return
     path = model.path
@@ -51,11 +52,11 @@ def check_model(key: str, model: ModelConfig) -> None:
         try:
             parse_tiny_path(path)
         except ValueError as exc:
-            raise ConfigError(f"{setting_key(key, 'path')}: {path!r}: {exc}") from None
+            raise ConfigError(f"{key}.path: {path!r}: {exc}") from None
         return
     looks_local = path.startswith(("/", "./", "../", "~")) or Path(path).expanduser().exists()
     if looks_local and not (Path(path).expanduser() / "config.json").is_file():
-        raise ConfigError(f"{setting_key(key, 'path')}: {path!r} is not a model folder (no config.json there)")
+        raise ConfigError(f"{key}.path: {path!r} is not a model folder (no config.json there)")
 
 
 def check_input(key: str, uri: str) -> None:
@@ -81,8 +82,6 @@ def check_input(key: str, uri: str) -> None:
 
 def _replica_needs(model: ModelConfig) -> tuple[float, float]:
     """(CPUs, GPUs) that one replica of ``model`` reserves, as the actor pool will ask Ray."""
-    from selfrevision.engines.vllm_engine import ray_resources
-
     resources = ray_resources(model)
     gpus = float(resources.get("num_gpus") or 0)
     if model.engine == "vllm" and resources.get("ray_remote_args_fn") is not None:

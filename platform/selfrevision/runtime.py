@@ -29,33 +29,17 @@ from typing import Any, TypeVar
 import yaml
 from pydantic import BaseModel
 
-from selfrevision.config.errors import ConfigError
 from selfrevision.config.help import render_help
-from selfrevision.config.loader import dump_config, load_config
+from selfrevision.config.loader import config_yaml, load_config
 from selfrevision.config.schema import JobConfig
-from selfrevision.io.atomic import write_json_atomic
+from selfrevision.errors import ConfigError
+from selfrevision.io.atomic import write_json_atomic, write_text_atomic
 from selfrevision.io.filesystems import is_remote, join_uri
+from selfrevision.paths import conf_dir
 from selfrevision.preflight import check_local_resources, preflight, wait_for_resources
 
 C = TypeVar("C", bound=BaseModel)
 log = logging.getLogger("selfrevision")
-
-REPO_ROOT = Path(__file__).resolve().parents[2]
-
-
-def conf_dir() -> Path:
-    """``conf/`` of the working directory (as ``ray job submit --working-dir`` lays it out), else the repo's."""
-    override = os.environ.get("SELFREVISION_CONF_DIR")
-    if override:
-        return Path(override)
-    local = Path.cwd() / "conf"
-    return local if local.is_dir() else REPO_ROOT / "conf"
-
-
-def cache_root() -> Path:
-    """Where built tiny models and the demo set are kept: ``SELFREVISION_CACHE``, else ``~/.cache/selfrevision``."""
-    return Path(os.environ.get("SELFREVISION_CACHE") or Path.home() / ".cache" / "selfrevision")
-
 
 @dataclass
 class RunContext:
@@ -122,7 +106,7 @@ def run_job(
         Path(tempfile.gettempdir()) / "selfrevision-runs" / hashlib.sha1(location.encode()).hexdigest()[:12] / run_name
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
-        dump_config(cfg, join_uri(location, "config.yaml"))
+        write_text_atomic(join_uri(location, "config.yaml"), config_yaml(cfg))
     except OSError as exc:  # no such bucket, no credentials, read-only volume, ...
         print(f"{job}: cannot write to output_dir={output_dir!r}: {exc}", file=sys.stderr)
         return 2

@@ -11,8 +11,8 @@ import os
 from pathlib import Path
 from typing import Any
 
-from selfrevision.config.errors import ConfigError
 from selfrevision.config.schema import WandbConfig
+from selfrevision.errors import ConfigError
 
 
 class Tracker:

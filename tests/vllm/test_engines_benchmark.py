@@ -13,7 +13,7 @@ pytestmark = needs_vllm
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_engines_suite_compares_equal_work_and_reads_vllms_prefix_counters():
-    from selfrevision.benchmarks import engines
+    from benchmarks import engines
 
     report = engines.run(scale=0.25, reps=1)
     assert report["examples"] == 2
@@ -29,7 +29,7 @@ def test_engines_suite_compares_equal_work_and_reads_vllms_prefix_counters():
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_distill_suite_on_vllm_gives_the_reference_plans(tiny_qwen_path):
-    from selfrevision.benchmarks import distill
+    from benchmarks import distill
 
     report = distill.run_vllm_worker(tiny_qwen_path, n=2, max_tokens=8, reps=1)
     # vLLM's greedy tokens are transformers' (one-at-a-time, image re-processed every call): same plans.

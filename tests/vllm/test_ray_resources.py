@@ -9,7 +9,7 @@ import pytest
 
 from pipelines.actor_pool import model_pool
 from selfrevision.config.schema import ModelConfig
-from selfrevision.engines.vllm_engine import ray_resources
+from selfrevision.engines.resources import ray_resources
 
 
 def resources(**fields) -> dict:

@@ -23,7 +23,7 @@ from typing import Any, Literal, Union
 
 from pydantic import BaseModel
 
-from selfrevision.config.errors import ConfigError
+from selfrevision.errors import ConfigError
 
 TOP = "top level"
 

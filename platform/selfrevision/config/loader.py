@@ -1,7 +1,9 @@
 """Load a job config: YAML defaults, then ``key=value`` overrides, then schema validation.
 
 OmegaConf reads the YAML and applies dotted overrides (list items included, e.g.
-``models.0.batch_size=4``); pydantic validates the result. Every failure becomes a
+``models.0.batch_size=4``); a string given for a model (``model=Qwen/...`` on train,
+``judge.model=gpt-4o``) sets that model's ``path`` and keeps its other settings. Pydantic
+validates the result. Every failure becomes a
 :class:`ConfigError` whose message names the offending key, so jobs exit with code 2 and a
 readable sentence instead of a traceback.
 """
@@ -15,7 +17,8 @@ import yaml
 from omegaconf import OmegaConf
 from pydantic import BaseModel, ValidationError
 
-from selfrevision.config.errors import ConfigError
+from selfrevision.config.schema import DECLARED_DEFAULTS, ModelConfig
+from selfrevision.errors import ConfigError
 
 T = TypeVar("T", bound=BaseModel)
 
@@ -57,8 +60,18 @@ def _apply(cfg, key: str, value: Any) -> None:
         if not last.isdigit() or int(last) >= len(node):
             raise ConfigError(f"bad key {key!r}: {'.'.join(parts[:-1])} has no item {last!r}")
         node[int(last)] = value
+    elif isinstance(value, str) and _is_model(node.get(last)):
+        # The path shorthand: the model's name follows the new path, as it does for ``models``' ``model=``.
+        node[last].path = value
+        node[last].name = None
     else:
         node[last] = value
+
+
+def _is_model(node: Any) -> bool:
+    """``node`` holds a :class:`ModelConfig`: the schema's defaults, merged under the YAML, give
+    every model its ``path``."""
+    return OmegaConf.is_dict(node) and "path" in node and set(node.keys()) <= set(ModelConfig.model_fields)
 
 
 def _describe(error: dict, schema: type[BaseModel]) -> str:
@@ -88,12 +101,6 @@ def _valid_keys(schema: type[BaseModel], loc: tuple) -> list[str]:
         if model is None:
             return []
     return sorted(model.model_fields)
-
-
-# The ``model_dump`` context under which a schema dumps its declared defaults: a field whose
-# default a validator resolves from other keys (``loop.revisions_per_round``: 3 for crv_reference,
-# else 2) dumps as null there, so the merged defaults never pin the value for another choice.
-DECLARED_DEFAULTS = "declared_defaults"
 
 
 def _defaults(schema: type[BaseModel]) -> dict:
@@ -132,8 +139,6 @@ def load_config(schema: type[T], defaults: str | Path | None, args: list[str] | 
         raise ConfigError(lines[0] if len(lines) == 1 else f"{len(lines)} invalid keys: " + "; ".join(lines)) from None
 
 
-def dump_config(cfg: BaseModel, path: str | Path) -> None:
-    """Write the resolved config as YAML (what was actually run, defaults included)."""
-    from selfrevision.io.atomic import write_text_atomic  # io reports bad paths with config's errors
-
-    write_text_atomic(path, yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+def config_yaml(cfg: BaseModel) -> str:
+    """The resolved config as YAML (what was actually run, defaults included)."""
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)

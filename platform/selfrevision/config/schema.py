@@ -1,8 +1,11 @@
 """Pydantic schemas shared by every job.
 
-Each job declares its own config class by subclassing :class:`JobConfig`; the shared pieces
-(models and their engines, W&B, Ray, the input contract) live here so that every job reads
-``model=``, ``engine=``, ``input=`` and friends the same way.
+Each job declares its own config class by subclassing :class:`JobConfig` (the contract every job
+shares: output, input, W&B, Ray, seed); a job that runs a list of models (distill, prepare)
+subclasses :class:`MultiModelJobConfig`, which adds ``models`` and its ``model=`` / ``engine=``
+shorthands. Every role that calls a model is a :class:`ModelConfig`-typed field (``models.N``,
+train's ``model``, ``judge.model``, each source's ``model``, ``embodied.planner``), so every engine
+knob reads the same way for every role.
 """
 
 from __future__ import annotations
@@ -11,9 +14,15 @@ import re
 from datetime import datetime, timezone
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, SerializationInfo, field_serializer, field_validator, model_validator
 
 EngineName = Literal["transformers", "vllm", "openai"]
+
+# The ``model_dump`` context under which a schema dumps its declared defaults (the loader's base
+# layer): a field whose default a validator resolves from other keys (``loop.revisions_per_round``:
+# 3 for crv_reference, else 2; a model's ``name``: from its ``path``) dumps as null there, so the
+# merged defaults never pin the value for another choice.
+DECLARED_DEFAULTS = "declared_defaults"
 
 
 class StrictModel(BaseModel):
@@ -67,7 +76,7 @@ class VLLMSettings(StrictModel):
     # Prompt + decode tokens one engine step may schedule; null keeps vLLM's default for the device.
     max_num_batched_tokens: int | None = Field(None, ge=1)
     # null: vLLM chooses on cuda ("mp" for TP>1 on one node), "uni" on cpu; "ray" spreads the shards
-    # over a placement group (see engines.vllm_engine.ray_resources); "uni" runs the model in the
+    # over a placement group (see engines.resources.ray_resources); "uni" runs the model in the
     # engine's process.
     distributed_executor_backend: str | None = None
     # KV cache size in GiB; null: sized from gpu_memory_utilization on cuda, 1 GiB on cpu.
@@ -146,24 +155,10 @@ class ModelConfig(StrictModel):
             object.__setattr__(self, "name", re.sub(r"[^A-Za-z0-9_.-]+", "-", stem) or "model")
         return self
 
-
-class ModelKey(str):
-    """A model's key in ``models_in_use()`` that also names its settings' keys: a section that
-    spells a model's settings its own way (the judge: ``judge.model``, ``judge.api_key_env``)
-    maps :class:`ModelConfig` settings to its own names in ``aliases``."""
-
-    aliases: dict[str, str]
-
-    def __new__(cls, key: str, aliases: dict[str, str] | None = None) -> ModelKey:
-        self = super().__new__(cls, key)
-        self.aliases = aliases or {}
-        return self
-
-
-def setting_key(key: str, setting: str) -> str:
-    """The config key of one setting (a :class:`ModelConfig` path such as ``openai.api_key_env``)
-    of the model at ``key``: ``models.0.openai.api_key_env``, ``judge.api_key_env``."""
-    return f"{key}.{key.aliases.get(setting, setting) if isinstance(key, ModelKey) else setting}"
+    @field_serializer("name")
+    def _declared_name(self, value: str, info: SerializationInfo) -> str | None:
+        """A name derived from ``path`` follows a ``path`` override (see :data:`DECLARED_DEFAULTS`)."""
+        return None if (info.context or {}).get(DECLARED_DEFAULTS) and "name" not in self.model_fields_set else value
 
 
 class WandbConfig(StrictModel):
@@ -202,17 +197,31 @@ class JobConfig(StrictModel):
     input: str | None = None
     image_root: str | None = None
     limit: int | None = Field(None, ge=1)
+    wandb: WandbConfig = Field(default_factory=WandbConfig)
+    ray: RayConfig = Field(default_factory=RayConfig)
+    seed: int = 0
+
+    def models_in_use(self) -> list[tuple[str, ModelConfig]]:
+        """Every model this run will call, with its config key (what :mod:`selfrevision.preflight`
+        checks and names in its messages); each job says which of its models the run uses."""
+        return []
+
+    def inputs_in_use(self) -> list[tuple[str, str]]:
+        """Every input this run will read, with its key (``null`` input: the job's built-in data)."""
+        return [("input", self.input)] if self.input else []
+
+
+class MultiModelJobConfig(JobConfig):
+    """A job that runs every model of a list (distill, prepare): ``models`` and its shorthands."""
+
     # Shorthands for a single model: ``model=`` replaces ``models`` by one model (its other
     # settings taken from the first configured model); ``engine=`` sets every model's engine.
     model: str | None = None
     engine: EngineName | None = None
     models: list[ModelConfig] = Field(default_factory=lambda: [ModelConfig()])
-    wandb: WandbConfig = Field(default_factory=WandbConfig)
-    ray: RayConfig = Field(default_factory=RayConfig)
-    seed: int = 0
 
     @model_validator(mode="after")
-    def _apply_shorthands(self) -> JobConfig:
+    def _apply_shorthands(self) -> MultiModelJobConfig:
         models = list(self.models) or [ModelConfig()]
         if self.model:
             first = models[0].model_dump()
@@ -228,9 +237,4 @@ class JobConfig(StrictModel):
         return self
 
     def models_in_use(self) -> list[tuple[str, ModelConfig]]:
-        """Every model this run will call, with its key (what :mod:`selfrevision.preflight` checks)."""
         return [(f"models.{i}", m) for i, m in enumerate(self.models)]
-
-    def inputs_in_use(self) -> list[tuple[str, str]]:
-        """Every input this run will read, with its key (``null`` input: the job's built-in data)."""
-        return [("input", self.input)] if self.input else []

@@ -20,7 +20,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image, ImageDraw
 
-from selfrevision.runtime import cache_root
+from selfrevision.paths import cache_root
 
 DEMO_VERSION = "demo-v1"
 

@@ -4,9 +4,14 @@
 :class:`~selfrevision.engines.Engine`, each example moving on as soon as its own replies arrive
 (many examples in flight at once), and yields one :class:`LoopResult` (final plan, counts, full
 trace) per example. The strategies' exact semantics are documented in :mod:`selfrevision.distill.strategies`.
+
+The distill job's schema is :class:`~selfrevision.distill.config.DistillConfig` (with the loop's
+:class:`LoopConfig`), the columns its shards have :mod:`selfrevision.distill.records`; the loop's
+examples, trace steps and results are in :mod:`selfrevision.distill.results`.
 """
 
 from selfrevision.distill.config import LoopConfig, LoopPrompts, VerifyConfig
+from selfrevision.distill.results import LoopExample, LoopResult, LoopTotals, TraceStep
 from selfrevision.distill.runner import (
     ExampleScheduler,
     run_examples,
@@ -16,7 +21,6 @@ from selfrevision.distill.runner import (
 )
 from selfrevision.distill.session import LoopSession, Plan
 from selfrevision.distill.strategies import STRATEGIES
-from selfrevision.distill.trace import LoopExample, LoopResult, LoopTotals, TraceStep
 
 __all__ = [
     "STRATEGIES",

@@ -1,4 +1,5 @@
-"""The configuration of the self-distillation loop (the ``loop:`` section of a job config).
+"""The distill job's schema (``conf/distill.yaml``): :class:`DistillConfig`, and the configuration
+of the self-distillation loop it runs (the ``loop:`` section, which other jobs' configs reuse).
 
 One schema covers every strategy so that a job switches between SelfReVision, its ablations and
 the baselines with a single ``loop.strategy=...`` override. Knobs that only one strategy reads
@@ -12,8 +13,8 @@ from typing import Literal
 
 from pydantic import Field, SerializationInfo, field_serializer, model_validator
 
-from selfrevision.config.loader import DECLARED_DEFAULTS
-from selfrevision.config.schema import StrictModel
+from selfrevision.config.schema import DECLARED_DEFAULTS, MultiModelJobConfig, StrictModel
+from selfrevision.data.images import DEFAULT_MAX_DECODE_PIXELS
 from selfrevision.prompts import PromptTemplate, SystemPrompt, get_prompt
 
 Strategy = Literal["crv", "crv_reference", "cr", "rv", "r", "p0", "p0_fewshot", "best_of_n"]
@@ -131,8 +132,23 @@ class LoopConfig(StrictModel):
     @field_serializer("revisions_per_round", "p0_retries")
     def _declared(self, value: int, info: SerializationInfo) -> int | None:
         """Resolved per strategy / parsing mode: the job's defaults must not pin them (see
-        :data:`selfrevision.config.loader.DECLARED_DEFAULTS`)."""
+        :data:`selfrevision.config.schema.DECLARED_DEFAULTS`)."""
         return None if (info.context or {}).get(DECLARED_DEFAULTS) else value
 
     def round_temperature(self, round_: int) -> float:
         return max(0.0, self.temperature + (round_ - 1) * self.temperature_increment)
+
+
+class DistillConfig(MultiModelJobConfig):
+    """``conf/distill.yaml``: the shared job contract plus the loop and the pipeline's knobs."""
+
+    loop: LoopConfig = Field(default_factory=LoopConfig)
+    # Examples handed to one actor call and written as one shard when its last example is done: the
+    # shard size (a resume reads one id column per shard). How busy the engine is comes from
+    # loop.max_active, fed by models.N.max_concurrent_batches such batches at once.
+    examples_per_batch: int = Field(64, ge=1)
+    max_request_chars: int = Field(2000, ge=1)
+    max_decode_pixels: int = Field(DEFAULT_MAX_DECODE_PIXELS, ge=1)
+    # Seconds between progress lines in the log (done/total, examples/s, ETA, errors) and W&B points.
+    log_every_s: float = Field(10.0, gt=0)
+    samples_to_log: int = Field(16, ge=0)

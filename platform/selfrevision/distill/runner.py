@@ -31,9 +31,9 @@ import time
 from collections.abc import AsyncIterable, AsyncIterator, Iterable, Iterator, Sequence
 
 from selfrevision.distill.config import LoopConfig
+from selfrevision.distill.results import LoopExample, LoopResult
 from selfrevision.distill.session import Call, EngineCallFailed, LoopSession, Reply
 from selfrevision.distill.strategies import STRATEGIES
-from selfrevision.distill.trace import LoopExample, LoopResult
 from selfrevision.engines.base import Engine, EngineError
 
 
@@ -105,8 +105,11 @@ class ExampleScheduler:
                 item = _Active(example, self.cfg)
                 while item.result is None:
                     start = time.perf_counter()
-                    replies = await asyncio.gather(*(self._reply(call) for call in item.pending))
-                    item.resume(list(replies), time.perf_counter() - start)
+                    if len(item.pending) == 1:  # most steps: awaited directly, no task to schedule
+                        replies = [await self._reply(item.pending[0])]
+                    else:
+                        replies = list(await asyncio.gather(*(self._reply(call) for call in item.pending)))
+                    item.resume(replies, time.perf_counter() - start)
                 return item.result
             finally:
                 self.active -= 1

@@ -12,7 +12,6 @@ local engine preprocesses the image once and vLLM's prefix cache shares it acros
 
 from __future__ import annotations
 
-import hashlib
 import re
 import uuid
 from collections.abc import Generator, Sequence
@@ -20,12 +19,13 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from selfrevision.distill.config import LoopConfig
-from selfrevision.distill.trace import LoopExample, TraceStep
+from selfrevision.distill.results import LoopExample, TraceStep
 from selfrevision.engines.base import (
     ChatRequest,
     ChoiceScores,
     Generation,
     SamplingParams,
+    derive_seed,
     image_key,
     image_part,
     user_message,
@@ -60,12 +60,6 @@ class Plan:
 
 Reply = Generation | ChoiceScores
 Exchange = Generator[list[Call], list[Reply], Any]
-
-
-def derive_seed(seed: int, example_id: str, index: int) -> int:
-    """A 31-bit seed that depends only on the run seed, the example and the call's position."""
-    digest = hashlib.blake2b(f"{seed}/{example_id}/{index}".encode(), digest_size=8).digest()
-    return int.from_bytes(digest, "big") >> 33
 
 
 _NUMBER = re.compile(r"\d+")

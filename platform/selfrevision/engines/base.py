@@ -51,6 +51,14 @@ class SamplingParams:
         return self.temperature is not None and self.temperature <= 0.0
 
 
+def derive_seed(seed: int, *parts: object) -> int:
+    """A 31-bit seed that depends only on the run seed and what names the call (an example and the
+    call's position, a question's key and its attempt), so sampled replies reproduce whatever else
+    runs beside them. Distill's loop, prepare and evaluate all seed their sampled calls with it."""
+    text = "/".join(str(p) for p in (seed, *parts))
+    return int.from_bytes(hashlib.blake2b(text.encode(), digest_size=8).digest(), "big") >> 33
+
+
 @dataclass
 class ChatRequest:
     messages: list[dict[str, Any]]

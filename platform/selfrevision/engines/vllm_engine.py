@@ -32,15 +32,14 @@ one-token request per prompt (``logprob_token_ids``; it reads the prefix cache l
 longer choice gets its own request over ``prompt + choice`` with ``prompt_logprobs`` (vLLM skips
 prefix-cache reads for those, to compute every position).
 
-Ray resources: :func:`ray_resources` gives the keyword arguments a Ray Data ``map_batches`` needs
-for one replica of a model (see its docstring for tensor parallelism).
+What a replica reserves from Ray (a GPU per tensor-parallel shard, a placement group with the Ray
+executor) is :func:`selfrevision.engines.resources.ray_resources`.
 """
 
 from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import functools
 import gc
 import itertools
 import logging
@@ -72,47 +71,6 @@ log = logging.getLogger(__name__)
 # start instead of ~20 s with worker processes), a 1 GiB KV cache, no graph capture, and 32-token KV
 # blocks so that a tiny model's short prompts fill whole blocks, the unit the prefix cache shares.
 CPU_SETTINGS = {"device": "cpu", **VLLM_DEVICE_DEFAULTS["cpu"]}
-
-
-# --------------------------------------------------------------------------- Ray resources
-
-def ray_resources(model: ModelConfig) -> dict[str, Any]:
-    """``map_batches`` keyword arguments (``num_cpus``, ``num_gpus``, ...) for one replica of ``model``.
-
-    vLLM on GPUs: one GPU per tensor-parallel shard. With the default executor (vLLM picks its
-    multiprocessing workers) the replica actor itself holds ``tensor_parallel_size`` GPUs, Ray
-    makes exactly those visible to it, and vLLM's workers run on them: a 72B model with
-    ``tensor_parallel_size: 4`` takes a 4-GPU slot on one node. With ``tensor_parallel_size: 1`` an
-    explicit fractional ``num_gpus`` (e.g. 0.5 with ``gpu_memory_utilization: 0.45``) packs two
-    replicas per GPU. With ``distributed_executor_backend: ray`` the actor holds no GPU: each
-    replica gets its own placement group of one ``{GPU: 1, CPU: 1}`` bundle per shard (created
-    by Ray Data through ``ray_remote_args_fn`` when the actor starts), the actor is scheduled
-    into it and vLLM's Ray workers take its bundles (``placement_group_capture_child_tasks``).
-    Other engines and the CPU build of vLLM use the model's ``num_gpus`` / no GPU.
-    """
-    resources: dict[str, Any] = {"num_cpus": model.num_cpus, "num_gpus": model.num_gpus}
-    if model.engine != "vllm":
-        return resources
-    settings = model.vllm.for_device()
-    tp = settings.tensor_parallel_size
-    if settings.device == "cpu":
-        resources["num_gpus"] = 0
-    elif settings.distributed_executor_backend == "ray":
-        resources["num_gpus"] = 0
-        resources["ray_remote_args_fn"] = functools.partial(placement_group_args, tp)
-    elif tp > 1 or not 0 < model.num_gpus < 1:
-        resources["num_gpus"] = tp
-    return resources
-
-
-def placement_group_args(tensor_parallel_size: int) -> dict[str, Any]:
-    """Remote args scheduling one replica into a fresh placement group with a GPU bundle per shard."""
-    import ray
-    from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
-
-    group = ray.util.placement_group([{"GPU": 1, "CPU": 1}] * tensor_parallel_size, strategy="STRICT_PACK")
-    return {"scheduling_strategy": PlacementGroupSchedulingStrategy(
-        group, placement_group_capture_child_tasks=True)}
 
 
 # --------------------------------------------------------------------------- the stepping thread

@@ -29,15 +29,16 @@ dataset / comparison when it holds several) is one model rater.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
-from selfrevision.config.errors import ConfigError
+from selfrevision.errors import ConfigError
 from selfrevision.evaluate.judge import CRITERIA, criterion_of, normalize_label
+from selfrevision.evaluate.records import RATINGS_FILE
+from selfrevision.stats import brennan_prediger, cohen_kappa, full_consensus, observed_agreement
 
 PAIR_TYPES = ("human-human", "model-model", "human-model")
 _SIDES = {"target": "target", "baseline": "baseline", "tie": "tie"}
@@ -50,44 +51,6 @@ class Rater:
     # criterion -> item_id -> label
     labels: dict[str, dict[str, str]] = field(default_factory=dict)
     frame: str = "sides"  # "sides": target/baseline/tie; "positions": A/B/Tie as shown
-
-
-def observed_agreement(a: dict[str, str], b: dict[str, str]) -> tuple[float | None, int]:
-    """Share of commonly rated items with the same label, and the number of such items."""
-    common = [k for k in a if k in b]
-    if not common:
-        return None, 0
-    return sum(a[k] == b[k] for k in common) / len(common), len(common)
-
-
-def brennan_prediger(a: dict[str, str], b: dict[str, str], categories: int = 3) -> float | None:
-    p_o, _ = observed_agreement(a, b)
-    chance = 1.0 / categories
-    return None if p_o is None else (p_o - chance) / (1.0 - chance)
-
-
-def cohen_kappa(a: dict[str, str], b: dict[str, str]) -> float | None:
-    """``None`` when undefined (no common items, or both raters always gave one same label)."""
-    common = [k for k in a if k in b]
-    if not common:
-        return None
-    n = len(common)
-    p_o = sum(a[k] == b[k] for k in common) / n
-    labels = {a[k] for k in common} | {b[k] for k in common}
-    p_e = sum(
-        (sum(a[k] == lab for k in common) / n) * (sum(b[k] == lab for k in common) / n) for lab in labels
-    )
-    return None if p_e >= 1.0 else (p_o - p_e) / (1.0 - p_e)
-
-
-def full_consensus(ratings: Sequence[dict[str, str]]) -> tuple[float | None, int]:
-    """Share of the items rated by every rater on which all gave the same label."""
-    if not ratings:
-        return None, 0
-    common = [k for k in ratings[0] if all(k in r for r in ratings[1:])]
-    if not common:
-        return None, 0
-    return sum(len({r[k] for r in ratings}) == 1 for k in common) / len(common), len(common)
 
 
 def _label(value: Any, plan_a: Any) -> tuple[str | None, str | None]:
@@ -147,9 +110,9 @@ def load_raters(
     """Raters of a CSV file, or the one model rater of a judge run directory."""
     path = Path(spec)
     if path.is_dir():
-        ratings = path / "ratings.csv"
+        ratings = path / RATINGS_FILE
         if not ratings.is_file():
-            raise ConfigError(f"{spec!r}: not a judge run directory (no ratings.csv)")
+            raise ConfigError(f"{spec!r}: not a judge run directory (no {RATINGS_FILE})")
         frame = pd.read_csv(ratings, dtype=str, keep_default_na=False)
         if dataset is not None:
             frame = frame[frame["dataset"] == dataset]

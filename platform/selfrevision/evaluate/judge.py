@@ -20,14 +20,14 @@ from __future__ import annotations
 import json
 import random
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from selfrevision.engines.asker import Answer, Asker, Parser, Query
 from selfrevision.evaluate.cache import cache_key
-from selfrevision.evaluate.calls import Answer, Asker, Query
 from selfrevision.evaluate.sources import Example
-from selfrevision.prompts import PromptTemplate, parse_json_reply, plan_steps
+from selfrevision.prompts import ParseResult, PromptTemplate, parse_json_reply, plan_steps
 
 # The five criteria by the JSON keys of the paper's judge.
 CRITERIA = ("Coverage", "Ordering", "Completeness", "Image-Grounded", "Overall")
@@ -123,6 +123,11 @@ def clean_plan_reference(plan: str) -> str:
 
 
 PARSERS = {"tolerant": (parse_pairwise, None), "reference": (parse_pairwise_reference, clean_plan_reference)}
+
+
+def asker_parser(parse: Callable[[str], tuple[dict[str, Any], bool]]) -> Parser:
+    """A judge reading's ``(values, ok)`` as the asker's :class:`ParseResult`."""
+    return lambda text: ParseResult(*parse(text), "judge")
 
 
 def _score(value: Any) -> float | None:
@@ -234,7 +239,7 @@ class PairwiseJudge:
             [(a, self._query(t, a)) for a in self._orders(t)] if not same_plan(t.target, t.baseline) else []
             for t in tasks
         ]
-        answers = self.asker.ask([q for per_task in plans for _, q in per_task], self.parse)
+        answers = self.asker.ask([q for per_task in plans for _, q in per_task], asker_parser(self.parse))
         return [self._verdict(per_task, answers) for per_task in plans]
 
     @staticmethod
@@ -247,14 +252,14 @@ class PairwiseJudge:
             orders.append(
                 {
                     "plan_a": "target" if a_is_target else "baseline",
-                    "labels": answer.values,
+                    "labels": answer.value or {},
                     "ok": answer.ok,
                     "error": answer.error,
                     "cached": answer.cached,
                 }
             )
             for criterion in CRITERIA:
-                label = answer.values.get(criterion)
+                label = (answer.value or {}).get(criterion)
                 sides[criterion].append(side_of(label, a_is_target, answer.error is not None))
         return PairVerdict({c: combine_orders(s) for c, s in sides.items()}, orders=orders)
 
@@ -301,5 +306,5 @@ class RubricJudge:
 
     def score(self, tasks: Sequence[RubricTask]) -> list[Answer]:
         queries = [self._query(t) for t in tasks]
-        answers = self.asker.ask(queries, parse_rubric)
+        answers = self.asker.ask(queries, asker_parser(parse_rubric))
         return [answers[q.key] for q in queries]

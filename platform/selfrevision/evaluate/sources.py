@@ -26,7 +26,6 @@ Generated plans are cached like judgments, so a rerun judges the very same plans
 
 from __future__ import annotations
 
-import glob as globlib
 import hashlib
 import json
 import logging
@@ -36,19 +35,19 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
-import pyarrow.dataset as pads
 import pyarrow.fs as pafs
 from PIL import Image
 
-from selfrevision.config.errors import ConfigError
 from selfrevision.config.schema import ModelConfig
-from selfrevision.data.demo import demo_dataset_dir
 from selfrevision.data.images import ImageError, decode_image, read_image_bytes
-from selfrevision.data.pairs import example_id, read_pairs_csv, read_pairs_folder
-from selfrevision.distill.trace import count_extra_calls
+from selfrevision.data.inputs import read_pairs_frame
+from selfrevision.data.pairs import example_id
+from selfrevision.distill.records import shard_columns
+from selfrevision.distill.results import count_extra_calls
 from selfrevision.engines import SamplingParams, build_engine
+from selfrevision.engines.asker import Asker, Query
+from selfrevision.errors import ConfigError
 from selfrevision.evaluate.cache import RecordCache, cache_key
-from selfrevision.evaluate.calls import Asker, Query
 from selfrevision.evaluate.config import (
     CheckpointSource,
     DatasetConfig,
@@ -57,12 +56,11 @@ from selfrevision.evaluate.config import (
     SourceConfig,
 )
 from selfrevision.io import list_shards, read_shards
-from selfrevision.prompts import get_prompt, parse_plan, system_prompt_text
+from selfrevision.prompts import ParseResult, get_prompt, parse_plan, system_prompt_text
+from selfrevision.train.records import METADATA_FILE, PROMPT_FORMATS
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_META = "selfrevision.json"
-PROMPT_FORMATS = ("bare_request", "planning_instruction")
 # How the paper's tables name the distill strategies.
 STRATEGY_LABELS = {
     "crv": "SelfReVision",
@@ -74,6 +72,11 @@ STRATEGY_LABELS = {
     "p0_fewshot": "Few-shot p0",
     "p0": "p0",
 }
+
+
+# The distill shard columns a source reads plans from, and those that locate its image (either).
+PLAN_COLUMNS = shard_columns("request", "p0", "final_plan")
+IMAGE_COLUMNS = shard_columns("image_path", "image_bytes")
 
 
 @dataclass(frozen=True)
@@ -177,8 +180,8 @@ def read_distill_run(run: str) -> dict[str, pd.DataFrame]:
         if not list_shards(str(shards)):
             continue
         frame = read_shards(str(shards)).to_pandas()
-        missing = {"request", "p0", "final_plan"} - set(frame.columns)
-        if missing or not {"image_path", "image_bytes"} & set(frame.columns):
+        missing = set(PLAN_COLUMNS) - set(frame.columns)
+        if missing or not set(IMAGE_COLUMNS) & set(frame.columns):
             raise ConfigError(f"{shards}: distill shards lack columns {sorted(missing) or ['image_path']}")
         if "n_calls" not in frame:
             frame["n_calls"] = _summary_calls(shards.parent / "summary.json")
@@ -210,32 +213,6 @@ def _resolve_path(path: str, image_root: str | None) -> str:
     return path
 
 
-def _read_pairs_frame(spec: str, image_root: str | None) -> pd.DataFrame:
-    """A pairs input as a pandas frame (the job runs in the driver: no Ray Dataset needed)."""
-    if spec in ("", "demo"):
-        spec = str(demo_dataset_dir() / "pairs.parquet")
-    if spec.endswith(".csv"):
-        if "://" not in spec and not Path(spec).is_file():
-            raise ConfigError(f"input {spec!r} does not exist")
-        return read_pairs_csv(spec, image_root)
-    if "://" not in spec and Path(spec).is_dir() and not list(Path(spec).glob("*.parquet")):
-        return read_pairs_folder(spec)
-    filesystem, path = pafs.FileSystem.from_uri(spec) if "://" in spec else (None, spec)
-    if filesystem is None and any(ch in spec for ch in "*?["):
-        path = sorted(globlib.glob(spec))
-        if not path:
-            raise ConfigError(f"input {spec!r}: the glob matches no file")
-    elif filesystem is None and not Path(spec).exists():
-        raise ConfigError(f"input {spec!r} does not exist")
-    try:
-        frame = pads.dataset(path, filesystem=filesystem, format="parquet").to_table().to_pandas()
-    except (FileNotFoundError, OSError, ValueError) as exc:
-        raise ConfigError(f"input {spec!r}: cannot read it as parquet ({exc})") from None
-    if "request" not in frame or not {"image_path", "image_bytes"} & set(frame.columns):
-        raise ConfigError(f"input {spec!r}: pairs need a request column and image_path or image_bytes")
-    return frame
-
-
 def load_evalset(cfg: DatasetConfig, images: ImageStore) -> EvalSet:
     """Read a dataset's examples (``limit``: the first N, in key order for distill runs)."""
     inputs = cfg.inputs
@@ -250,9 +227,9 @@ def load_evalset(cfg: DatasetConfig, images: ImageStore) -> EvalSet:
             for frame in read_distill_run(run).values():
                 evalset.key_rows(frame, register=True)
         keys = sorted(evalset.examples)
-    else:  # read_pairs_csv already resolved image paths against image_root
+    else:  # read_pairs_frame already resolved CSV image paths against image_root
         evalset = EvalSet(cfg.name, {}, images)
-        evalset.key_rows(_read_pairs_frame(inputs[0], cfg.image_root), register=True)
+        evalset.key_rows(read_pairs_frame(inputs[0], cfg.image_root), register=True)
         keys = list(evalset.examples)
     if cfg.limit:
         keys = keys[: cfg.limit]
@@ -324,7 +301,7 @@ def distill_plans(source: DistillSource, evalset: EvalSet) -> PlanSet | None:
 
 
 def _read_checkpoint_meta(path: str) -> tuple[dict[str, Any], str]:
-    meta_path = f"{path.rstrip('/')}/{CHECKPOINT_META}"
+    meta_path = f"{path.rstrip('/')}/{METADATA_FILE}"
     try:
         if "://" in meta_path:
             fs, inner = pafs.FileSystem.from_uri(meta_path)
@@ -335,10 +312,10 @@ def _read_checkpoint_meta(path: str) -> tuple[dict[str, Any], str]:
             text, stamp = Path(meta_path).read_text(), str(Path(meta_path).stat().st_mtime_ns)
         meta = json.loads(text)
     except (OSError, ValueError) as exc:
-        raise ConfigError(f"checkpoint {path!r}: cannot read {CHECKPOINT_META} ({exc})") from None
+        raise ConfigError(f"checkpoint {path!r}: cannot read {METADATA_FILE} ({exc})") from None
     if meta.get("prompt_format") not in PROMPT_FORMATS:
         raise ConfigError(
-            f"checkpoint {path!r}: {CHECKPOINT_META} prompt_format must be one of {PROMPT_FORMATS}"
+            f"checkpoint {path!r}: {METADATA_FILE} prompt_format must be one of {PROMPT_FORMATS}"
         )
     return meta, stamp
 
@@ -351,6 +328,11 @@ def model_identity(model: ModelConfig) -> dict[str, Any]:
     return identity
 
 
+def _plan_reply(text: str) -> ParseResult:
+    """A generated plan as the cache stores it: whatever the model wrote counts."""
+    return ParseResult({"plan": parse_plan(text).value}, True, "plan")
+
+
 def generated_plans(
     source: GenerateSource | CheckpointSource,
     name: str,
@@ -358,7 +340,8 @@ def generated_plans(
     cache: RecordCache,
     batch_size: int,
 ) -> PlanSet:
-    """Plans written by the source's model for every example of ``evalset`` (cached)."""
+    """Plans written by the source's model for every example of ``evalset`` (cached; at most
+    ``batch_size`` examples asked at once)."""
     model = source.model
     if isinstance(source, CheckpointSource):
         meta, stamp = _read_checkpoint_meta(model.path)
@@ -373,9 +356,7 @@ def generated_plans(
             source.temperature,
         )
         identity = {**model_identity(model), "prompt": instruction.id, "system": system_prompt}
-    sampling = SamplingParams(
-        temperature=temperature, max_tokens=source.max_tokens, seed=None if temperature == 0 else 0
-    )
+    sampling = SamplingParams(temperature=temperature, max_tokens=source.max_tokens)
     queries = {}
     for example in evalset.examples.values():
         text = instruction.render(user_input=example.request) if instruction else example.request
@@ -386,13 +367,14 @@ def generated_plans(
             max_tokens=source.max_tokens,
             **identity,
         )
-        queries[example.key] = Query(key, text, example.image_id, system_prompt)
-    asker = Asker(lambda: build_engine(model), cache, evalset.images.load, sampling, batch_size=batch_size)
+        queries[example.key] = Query(key, text, example.image_id, system_prompt=system_prompt)
+    asker = Asker(lambda: build_engine(model), sampling, cache=cache, load_image=evalset.images.load,
+                  concurrency=batch_size, flush_every=batch_size)
     try:
-        answers = asker.ask(list(queries.values()), lambda text: ({"plan": parse_plan(text).value}, True))
+        answers = asker.ask(list(queries.values()), _plan_reply)
     finally:
         asker.close()
-    plans = {k: answers[q.key].values["plan"] for k, q in queries.items() if answers[q.key].error is None}
+    plans = {k: answers[q.key].value["plan"] for k, q in queries.items() if answers[q.key].error is None}
     log.info("source %s on %s: %d plans (%d new calls)", name, evalset.name, len(plans), asker.calls)
     return PlanSet(
         source.label or name,

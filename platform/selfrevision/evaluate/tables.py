@@ -1,5 +1,5 @@
 """The judge suite's outputs: results.json / results.csv, the paper's Table 1 in markdown and a
-PNG chart of Imp. with its intervals.
+PNG chart of Imp. with its intervals (the files and entries are named in :mod:`.records`).
 
 Table 1 layout: models as row groups, one row per comparison ("⇔ SelfReVision"), the criteria as
 columns, each cell "baseline-win ⇔ target-win" in percent, then Imp. (Overall target-win minus
@@ -10,14 +10,24 @@ block of columns per dataset, side by side.
 from __future__ import annotations
 
 import io
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
-from selfrevision.evaluate.aggregate import MeanScore, WinRates
 from selfrevision.evaluate.judge import CRITERIA
+from selfrevision.evaluate.records import (
+    ABSOLUTE_CSV,
+    ABSOLUTE_MD,
+    IMP_CHART,
+    RESULTS_CSV,
+    RESULTS_JSON,
+    TABLE1_MD,
+    AbsoluteResult,
+    ComparisonResult,
+    results_document,
+)
 from selfrevision.io import write_bytes_atomic, write_json_atomic, write_text_atomic
 
 SHORT_NAMES = {
@@ -28,42 +38,6 @@ SHORT_NAMES = {
     "Overall": "Overall",
 }
 IMP_CRITERION = "Overall"
-
-
-@dataclass
-class ComparisonResult:
-    """One comparison on one dataset."""
-
-    dataset: str
-    group: str
-    label: str
-    target: str
-    baseline: str
-    n: int
-    criteria: dict[str, WinRates]
-    identical: int = 0
-    # Dataset examples left out because one side has no plan (missing row, failed generation).
-    missing: int = 0
-    extra_calls: float | None = None
-
-    def as_dict(self) -> dict[str, Any]:
-        out = asdict(self)
-        out["criteria"] = {c: r.as_dict() for c, r in self.criteria.items()}
-        return out
-
-
-@dataclass
-class AbsoluteResult:
-    """Mean rubric scores of one plan source on one dataset."""
-
-    dataset: str
-    group: str
-    source: str
-    label: str
-    criteria: dict[str, MeanScore] = field(default_factory=dict)
-
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 def _fmt(value: float | None, digits: int = 0) -> str:
@@ -232,16 +206,13 @@ def write_tables(
 ) -> list[str]:
     """Write every output file; returns their names."""
     title = f"Win rates against the baseline (judge: {meta['judge']}, orders: {meta['orders']})"
-    write_json_atomic(
-        run_dir / "results.json",
-        {**meta, "comparisons": [r.as_dict() for r in results], "absolute": [r.as_dict() for r in absolute]},
-    )
-    write_text_atomic(run_dir / "results.csv", results_frame(results).to_csv(index=False))
-    write_text_atomic(run_dir / "table1.md", markdown_table1(results, title))
-    written = ["results.json", "results.csv", "table1.md"]
+    write_json_atomic(run_dir / RESULTS_JSON, results_document(meta, results, absolute))
+    write_text_atomic(run_dir / RESULTS_CSV, results_frame(results).to_csv(index=False))
+    write_text_atomic(run_dir / TABLE1_MD, markdown_table1(results, title))
+    written = [RESULTS_JSON, RESULTS_CSV, TABLE1_MD]
     if chart and results:
-        plot_imp(results, run_dir / "imp.png")
-        written.append("imp.png")
+        plot_imp(results, run_dir / IMP_CHART)
+        written.append(IMP_CHART)
     if absolute:
         rows = [
             {
@@ -255,10 +226,10 @@ def write_tables(
             for r in absolute
             for c, s in r.criteria.items()
         ]
-        write_text_atomic(run_dir / "absolute.csv", pd.DataFrame(rows).to_csv(index=False))
+        write_text_atomic(run_dir / ABSOLUTE_CSV, pd.DataFrame(rows).to_csv(index=False))
         write_text_atomic(
-            run_dir / "absolute.md",
+            run_dir / ABSOLUTE_MD,
             markdown_absolute(absolute, f"Rubric scores (1-5, judge: {meta['judge']})"),
         )
-        written += ["absolute.csv", "absolute.md"]
+        written += [ABSOLUTE_CSV, ABSOLUTE_MD]
     return written

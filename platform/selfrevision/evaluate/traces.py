@@ -1,4 +1,5 @@
-"""``jobs/evaluate.py suite=traces``: the paper's real-world path-trace study, with its ratings.
+"""The paper's real-world path-trace study (``suite=traces``), with its ratings; its driver is
+:func:`pipelines.evaluate_job.run_traces_suite`.
 
 The paper (embodied evaluation, "real-world setting") had plans written for photographed scenes
 (``hamster_eval.csv``), asked HAMSTER for a gripper path for every step of every plan, and had
@@ -8,7 +9,7 @@ method (70% for SelfReVision against 61% for the base plans). This suite does ea
 1. **Plans per method**: a distill loop strategy run by ``traces.planner`` with the authors'
    action-restricted prompts (``p0``, ``crv``, ``crv_reference``, ...), or a plan source of the
    evaluate job (``sources``: generated, checkpoint or distill plans). Plans are split into steps
-   with :func:`selfrevision.sim.block_plans.plan_steps`.
+   with :func:`selfrevision.sim.block_plans.block_plan_steps`.
 2. **A path per step** from ``traces.path_model`` (a HAMSTER server through the openai engine),
    asked with HAMSTER's own prompt about the scene image, read with
    :func:`selfrevision.sim.traces.parse_path` and drawn on the image with
@@ -26,7 +27,7 @@ method (70% for SelfReVision against 61% for the base plans). This suite does ea
 5. **Optionally a VLM rater** (``traces.rater``, any engine) rates each drawn path: its
    ``rater_ratings.csv`` and ``rater_table.*``; with ``traces.ratings`` and
    ``traces.rater_ratings=[...]`` its agreement with the human ratings (observed agreement,
-   Brennan-Prediger with two categories, Cohen's kappa: :mod:`selfrevision.evaluate.agreement`).
+   Brennan-Prediger with two categories, Cohen's kappa: :mod:`selfrevision.stats`).
 
 Plans, paths and rater verdicts are cached like judgments (``cache.dir``), so a rerun or a run
 with one more method pays only for what is new.
@@ -36,41 +37,37 @@ from __future__ import annotations
 
 import html
 import io
-import json
 import logging
 import random
-from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, get_args
 
 import pandas as pd
 from PIL import Image
 
-from selfrevision.config.errors import ConfigError
 from selfrevision.config.schema import ModelConfig
 from selfrevision.distill import LoopExample, run_examples
 from selfrevision.distill.config import CRV_REFERENCE_ONLY, Strategy
 from selfrevision.engines import Engine, SamplingParams, build_engine
-from selfrevision.evaluate.agreement import brennan_prediger, cohen_kappa, observed_agreement
+from selfrevision.engines.asker import Answer, Asker, Query, known_values
+from selfrevision.errors import ConfigError
 from selfrevision.evaluate.cache import RecordCache, cache_key
-from selfrevision.evaluate.calls import Answer, Asker, Query
+from selfrevision.evaluate.cells import PlanResolver
 from selfrevision.evaluate.config import EvaluateConfig, TracesLoopConfig, TracesSuiteConfig
 from selfrevision.evaluate.sources import (
     STRATEGY_LABELS,
     EvalSet,
     ImageStore,
     PlanSet,
-    load_evalset,
     model_identity,
 )
-from selfrevision.evaluate.suites import PlanResolver, _track, dataset_configs
-from selfrevision.io import write_bytes_atomic, write_json_atomic, write_text_atomic
-from selfrevision.prompts import get_prompt
-from selfrevision.runtime import RunContext
-from selfrevision.sim.block_plans import plan_steps
-from selfrevision.sim.evaluation import slug
+from selfrevision.io import write_bytes_atomic, write_text_atomic
+from selfrevision.prompts import ParseResult, get_prompt
+from selfrevision.sim.block_plans import block_plan_steps
+from selfrevision.sim.evaluation import file_slug
 from selfrevision.sim.traces import TraceParseError, draw_path, parse_path
+from selfrevision.stats import brennan_prediger, cohen_kappa, observed_agreement
 
 log = logging.getLogger(__name__)
 
@@ -141,7 +138,7 @@ def loop_plans(suite: TracesSuiteConfig, method: str, evalset: EvalSet, cache: R
         record = cache.get(keys[key])
         if record is not None:
             answer = Answer.from_record(record)
-            plans[key], extra[key] = answer.values["plan"], answer.values["extra_calls"]
+            plans[key], extra[key] = answer.value["plan"], answer.value["extra_calls"]
         else:
             image = evalset.images.load(example.image_id) if example.image_id else None
             todo.append(LoopExample(key, image, example.request))
@@ -194,38 +191,40 @@ def build_steps(evalset: EvalSet, methods: dict[str, PlanSet]) -> list[StepRecor
         for method, plans in methods.items():
             if key not in plans.plans:
                 continue
-            for index, text in enumerate(plan_steps(plans.plans[key]), start=1):
+            for index, text in enumerate(block_plan_steps(plans.plans[key]), start=1):
                 steps.append(StepRecord(key, method, plans.label, index, text, example.request, scene,
                                         example.image_id or ""))
     return steps
 
 
-def _parse_path_reply(text: str) -> tuple[dict[str, Any], bool]:
+def _parse_path_reply(text: str) -> ParseResult:
     try:
         items = parse_path(text)
-    except TraceParseError:
-        return {"points": None}, False
-    return {"points": sum(i.kind == "point" for i in items)}, True
+    except TraceParseError as exc:
+        return ParseResult({"points": None}, False, "path", str(exc))
+    return ParseResult({"points": sum(i.kind == "point" for i in items)}, True, "path")
 
 
-def _yes_no(text: str) -> tuple[dict[str, Any], bool]:
+def _yes_no(text: str) -> ParseResult:
     """The rater's verdict from the first word of its reply ("Yes.", "no, the path ...")."""
     words = text.strip().lower().split()
     first = "".join(c for c in words[0] if c.isalpha()) if words else ""
     verdict = {"yes": 1, "no": 0}.get(first)
-    return {"rating": verdict}, verdict is not None
+    return ParseResult({"rating": verdict}, verdict is not None, "yes_no")
 
 
 def _asker(model: ModelConfig, cache: RecordCache, images: ImageStore, temperature: float, max_tokens: int,
            parse_retries: int = 0) -> Asker:
     return Asker(
         lambda: build_engine(model),
-        cache,
-        images.load,
-        SamplingParams(temperature=temperature, max_tokens=max_tokens, seed=None if temperature == 0 else 0),
-        retry_sampling=SamplingParams(temperature=max(temperature, 0.7), max_tokens=max_tokens, seed=0),
-        parse_retries=parse_retries,
-        batch_size=model.batch_size,
+        SamplingParams(temperature=temperature, max_tokens=max_tokens),
+        retries=parse_retries,
+        retry_temperature=max(temperature, 0.7),
+        rank=known_values,
+        cache=cache,
+        load_image=images.load,
+        concurrency=model.batch_size,
+        flush_every=model.batch_size,
     )
 
 
@@ -258,7 +257,7 @@ def predict_paths(suite: TracesSuiteConfig, steps: list[StepRecord], images: Ima
             scene.thumbnail((suite.image_max_side, suite.image_max_side))
             scenes[step.image_id] = scene
         drawn = draw_path(scenes[step.image_id], parse_path(answer.reply))
-        relative = Path("traces", slug(step.method), step.item_id[:16], f"step_{step.step:02d}.png")
+        relative = Path("traces", file_slug(step.method), step.item_id[:16], f"step_{step.step:02d}.png")
         buffer = io.BytesIO()
         drawn.save(buffer, format="PNG")
         write_bytes_atomic(out / relative, buffer.getvalue())
@@ -286,7 +285,7 @@ def rate_paths(suite: TracesSuiteConfig, steps: list[StepRecord], images: ImageS
     for step, query in zip(drawn, queries, strict=True):
         answer = answers[query.key]
         step.rater_reply = answer.reply
-        step.rater = answer.values.get("rating") if answer.error is None else None
+        step.rater = answer.value.get("rating") if answer.error is None else None
     return asker.calls
 
 
@@ -452,92 +451,3 @@ def sheet_html(steps: list[StepRecord], order_seed: int) -> str:
             parts.append("</div>")
     parts.append("<p><button onclick='saveRatings()'>Save ratings.csv</button></p></body></html>")
     return "\n".join(parts)
-
-
-def _table_from_ratings(cfg: EvaluateConfig, ctx: RunContext) -> dict[str, Any]:
-    """``traces.ratings=FILE``: the table (and rater agreement) from filled sheets only."""
-    suite, out = cfg.traces, ctx.run_dir
-    human = read_ratings(suite.ratings, "traces.ratings")
-    table = success_table(human)
-    outputs = write_table(table, out, "trace_table", "Path traces: share of steps rated correct")
-    raters = {}
-    for i, spec in enumerate(suite.rater_ratings):  # a rater_ratings.csv, or the run folder holding one
-        path = Path(spec) / "rater_ratings.csv" if Path(spec).is_dir() else Path(spec)
-        name = path.parent.name if path.stem == "rater_ratings" else path.stem
-        raters[name if name not in raters else f"{name}-{i}"] = read_ratings(str(path), f"traces.rater_ratings.{i}")
-    summary: dict[str, Any] = {"suite": "traces", "mode": "ratings", "ratings": suite.ratings,
-                               "success_rate": success_rates(table)}
-    if raters:
-        report = agreement(human, raters)
-        write_json_atomic(out / "agreement.json", report)
-        outputs.append("agreement.json")
-        summary["agreement"] = report
-    summary["outputs"] = outputs
-    _track(cfg, ctx, {"trace_table": table}, {f"success_rate/{k}": v for k, v in summary["success_rate"].items()})
-    return summary
-
-
-def run_traces_suite(cfg: EvaluateConfig, ctx: RunContext) -> dict[str, Any]:
-    suite, out = cfg.traces, ctx.run_dir
-    if suite.ratings:
-        return _table_from_ratings(cfg, ctx)
-    datasets = dataset_configs(cfg)
-    if len(datasets) != 1:
-        raise ConfigError(f"suite=traces reads one set of scenes: set input=<hamster_eval.csv> "
-                          f"(datasets declares {len(datasets)})")
-    images = ImageStore()
-    evalset = load_evalset(datasets[0], images)
-    cache_root = cfg.cache.dir or str(Path(cfg.output_dir) / "evaluate-cache")
-    caches = {name: RecordCache(f"{cache_root}/{name}" if cfg.cache.enabled else None)
-              for name in ("plans", "trace_plans", "paths", "trace_ratings")}
-    methods = resolve_methods(cfg, evalset, caches)
-    steps = build_steps(evalset, methods)
-    path_calls = predict_paths(suite, steps, images, caches["paths"], out)
-    unreached = sum(s.status == "engine_error" for s in steps)
-    if unreached:
-        log.warning("the path model at %s failed on %d of %d steps (left unrated; a rerun asks again)",
-                    suite.path_model.openai.base_url if suite.path_model.engine == "openai" else suite.path_model.path,
-                    unreached, len(steps))
-    outputs = []
-    sheet = sheet_frame(steps)
-    write_text_atomic(out / "ratings.csv", sheet.to_csv(index=False))
-    write_text_atomic(out / "rating_sheet.html", sheet_html(steps, suite.sheet_seed))
-    outputs += ["ratings.csv", "rating_sheet.html"]
-    rater_calls, rater_table = 0, None
-    if suite.rater is not None:
-        rater_calls = rate_paths(suite, steps, images, caches["trace_ratings"], out)
-        rated = rater_frame(steps, suite.rater.name or "rater")
-        write_text_atomic(out / "rater_ratings.csv", rated.to_csv(index=False))
-        rater_table = success_table(read_ratings(str(out / "rater_ratings.csv"), "rater_ratings.csv"))
-        outputs += ["rater_ratings.csv", *write_table(rater_table, out, "rater_table",
-                                                      f"Path traces rated by {suite.rater.name}")]
-    write_text_atomic(out / "steps.jsonl", "".join(json.dumps(asdict(s), ensure_ascii=False) + "\n" for s in steps))
-    outputs.append("steps.jsonl")
-
-    def count(method: str, predicate: Callable[[StepRecord], bool]) -> int:
-        return sum(s.method == method and predicate(s) for s in steps)
-
-    summary: dict[str, Any] = {
-        "suite": "traces",
-        "scenes": len(evalset.examples),
-        "skipped": dict(evalset.skipped),
-        "methods": {
-            m: {"label": p.label, "plans": len(p.plans), "plan_errors": p.errors,
-                # +#Inf: calls per plan beyond the base plan (LoopResult.extra_calls), where known
-                "extra_calls": round(sum(p.extra_calls.values()) / len(p.extra_calls), 2) if p.extra_calls else None,
-                "steps": count(m, lambda s: True), "paths": count(m, lambda s: s.status == "ok"),
-                "no_path": count(m, lambda s: s.status == "no_path"),
-                "engine_errors": count(m, lambda s: s.status == "engine_error")}
-            for m, p in methods.items()
-        },
-        "path_calls": path_calls,
-        "rater_calls": rater_calls,
-        "next": "fill ratings.csv (or use rating_sheet.html), then: python jobs/evaluate.py suite=traces "
-                "traces.ratings=<filled ratings.csv>",
-        "outputs": outputs,
-    }
-    if rater_table is not None:
-        summary["rater_success_rate"] = success_rates(rater_table)
-    _track(cfg, ctx, {"trace_steps": sheet.drop(columns=["image"])},
-           {"steps": len(steps), "paths": sum(s.status == "ok" for s in steps), "path_calls": path_calls})
-    return summary

@@ -23,7 +23,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.fs as pafs
 
-from selfrevision.config.errors import ConfigError
+from selfrevision.errors import ConfigError
 
 S3_MAX_ATTEMPTS = 10
 

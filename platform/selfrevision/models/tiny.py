@@ -58,7 +58,7 @@ from transformers import (
 from transformers.tokenization_utils_base import PreTrainedTokenizerBase
 
 from selfrevision.models.hub_layout import to_hub_layout
-from selfrevision.runtime import cache_root
+from selfrevision.paths import cache_root
 
 # Bump whenever a change here changes what gets built: cached builds are keyed by it.
 BUILDER_VERSION = "3"

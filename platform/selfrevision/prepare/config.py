@@ -11,7 +11,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from selfrevision.config.schema import JobConfig, ModelConfig, StrictModel
+from selfrevision.config.schema import ModelConfig, MultiModelJobConfig, StrictModel
 from selfrevision.data.images import DEFAULT_MAX_DECODE_PIXELS
 from selfrevision.prompts import get_prompt
 
@@ -138,7 +138,7 @@ class Price(StrictModel):
     completion_usd_per_mtok: float = Field(ge=0)
 
 
-class PrepareConfig(JobConfig):
+class PrepareConfig(MultiModelJobConfig):
     """``conf/prepare.yaml``: the shared job contract plus one section per pipeline step."""
 
     source: SourceConfig = Field(default_factory=SourceConfig)

@@ -47,7 +47,7 @@ class FilterDecision:
     reasons: list[str] = field(default_factory=list)  # "<field>=<value>" for each field that failed
 
 
-def decide(verdict: dict[str, str], keep_if: dict[str, list[str]]) -> FilterDecision:
+def apply_keep_if(verdict: dict[str, str], keep_if: dict[str, list[str]]) -> FilterDecision:
     """Keep only if every field of the rule has an accepted value."""
     reasons = []
     for key, accepted in keep_if.items():

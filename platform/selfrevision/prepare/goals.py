@@ -22,7 +22,7 @@ from selfrevision.prompts import ParseResult, parse_json_reply, plan_steps
 
 
 @dataclass(frozen=True)
-class Goal:
+class GeneratedGoal:
     index: int  # the request's slot in the reply, from 1
     request: str
     steps: tuple[str, ...]
@@ -50,7 +50,7 @@ def _text(value) -> str | None:
 
 
 def parse_goals(text: str | None, requests_per_image: int) -> ParseResult:
-    """The goals of a reply (value: ``list[Goal]``); ok if at least one request is usable."""
+    """The goals of a reply (value: ``list[GeneratedGoal]``); ok if at least one request is usable."""
     parsed = parse_json_reply(text)
     if not parsed.ok:
         return parsed
@@ -60,7 +60,7 @@ def parse_goals(text: str | None, requests_per_image: int) -> ParseResult:
         request = _text(fields.get(f"userinput{k}"))
         if request:
             goals.append(
-                Goal(k, request, _steps(fields.get(f"steps{k}")), _text(fields.get(f"robotresponse{k}")))
+                GeneratedGoal(k, request, _steps(fields.get(f"steps{k}")), _text(fields.get(f"robotresponse{k}")))
             )
     if not goals:
         return ParseResult([], False, "no_requests", f"no User_Input1..{requests_per_image} in the reply")

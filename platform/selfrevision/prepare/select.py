@@ -19,7 +19,7 @@ import pandas as pd
 import pyarrow as pa
 import yaml
 
-from selfrevision.config.errors import ConfigError
+from selfrevision.errors import ConfigError
 from selfrevision.prepare.config import SelectConfig
 
 log = logging.getLogger(__name__)

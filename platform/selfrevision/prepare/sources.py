@@ -33,7 +33,7 @@ import pyarrow.compute as pc
 import pyarrow.dataset as pads
 import pyarrow.fs as pafs
 
-from selfrevision.config.errors import ConfigError
+from selfrevision.errors import ConfigError
 from selfrevision.io.filesystems import resolve_filesystem
 from selfrevision.prepare.config import Places365Source, PrepareConfig, SourceConfig
 

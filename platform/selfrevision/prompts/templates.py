@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import string
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Annotated
 
 from pydantic import AfterValidator
 
-from selfrevision.config.errors import ConfigError
+from selfrevision.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -27,7 +28,7 @@ class PromptTemplate:
     def id(self) -> str:
         return f"{self.name}@{self.version}"
 
-    @property
+    @cached_property  # parsed once: every model call renders a template
     def fields(self) -> tuple[str, ...]:
         return tuple(f for _, f, _, _ in string.Formatter().parse(self.text) if f)
 
@@ -458,6 +459,63 @@ where it opens. The robot was asked to carry out this single step of a plan: "{s
 Would the gripper, following the drawn path, carry out this step correctly: the right object, the right \
 motion and the right place? Answer with only "yes" or "no".""")
 
+# --- The block world's prompts (worded by this project: the paper publishes none of them) --------
+
+# The code-as-policies prompt of the embodied suite's ``executor: code`` (selfrevision.sim.code_policy):
+# the five primitives, the coordinate convention, one worked example, the scene's objects.
+CODE_POLICY = PromptTemplate("code_policy", "project-v1", """\
+You write Python code that makes a robot arm carry out a plan on a table with blocks.
+
+The code may call only these functions:
+- get_obj_names() -> list of the object names, such as ["red block", "blue block"]
+- get_obj_pos(name) -> (x, y): where the object is on the table, in metres
+- denormalize_xy([u, v]) -> (x, y): the table position, in metres, of normalized table coordinates
+  (u, v), each between 0 and 1: (0, 0) is the bottom-left corner of the dark mat in the picture,
+  (1, 1) its top-right corner, u grows to the right and v grows up the picture
+- pick_place(name, (x, y)): picks the object up and puts it down at (x, y), in metres
+- say(text): tells the person what the robot is doing
+
+Write plain Python: no import statements, no files, no names that start with an underscore.
+Built-in functions such as range, len, min, max, zip, enumerate, round and abs are available.
+
+Example plan:
+1. Move the red block to (0.2, 0.5)
+2. Move the blue block to (0.8, 0.5)
+Example code:
+```python
+for name, uv in [("red block", [0.2, 0.5]), ("blue block", [0.8, 0.5])]:
+    pick_place(name, denormalize_xy(uv))
+say("The red and blue blocks are in a row.")
+```
+
+Objects on the table: {objects}
+Goal: {goal}
+Plan:
+{plan}
+
+Answer with the code only, in one ```python block.""")
+
+# The path question of the block world's trace study (selfrevision.sim.traces.predict_block_paths), in
+# HAMSTER's answer format, for any VLM.
+GRIPPER_PATH = PromptTemplate("gripper_path", "project-v1", """\
+The picture shows a table seen by a robot's camera. The robot's gripper must carry out
+this step: <quest>{step}</quest>
+
+Give the gripper's path in the picture as a list of points between <ans> and </ans>. Each point is
+(x, y), where x and y are fractions of the picture's width and height between 0 and 1, measured
+from the top-left corner (x to the right, y down). Put <action>Close Gripper</action> where the
+gripper closes on an object and <action>Open Gripper</action> where it lets go. For example:
+<ans>[(0.52, 0.40), (0.50, 0.62), <action>Close Gripper</action>, (0.47, 0.45), (0.30, 0.58),
+<action>Open Gripper</action>]</ans>""")
+
+# The embodied suite's request to the planner (``embodied.request_template``'s default): the goal,
+# the blocks and the published plans' step format, which the block executor parses.
+BLOCK_REQUEST = PromptTemplate("block_request", "project-v1", (
+    "{goal} The blocks on the table are the {items}. Write one step per line as "
+    '"Move the <colour> block to (x, y)", with x and y in normalized table coordinates: (0, 0) is the '
+    "table's bottom-left corner and (1, 1) its top-right corner. Not every block must be used."
+))
+
 # --- The published code's own prompts (chan0park/SelfReVision, commit 3aaadda, src/) --------
 #
 # Where the authors' scripts worded a prompt differently from the paper's appendix (spacing,
@@ -746,6 +804,9 @@ PROMPTS: dict[str, PromptTemplate] = {
         VERIFY_HAMSTER,
         HAMSTER_PATH,
         TRACE_RATING,
+        CODE_POLICY,
+        GRIPPER_PATH,
+        BLOCK_REQUEST,
         SYSTEM_AUTHORS,
         SYSTEM_QWEN_DEFAULT,
         INITIAL_PLAN_AUTHORS,
@@ -775,6 +836,9 @@ DEFAULT_VERSION = {
     "goal_generation": "paper-v1",
     "hamster_path": "hamster-beta-v1",
     "trace_rating": "project-v1",
+    "code_policy": "project-v1",
+    "gripper_path": "project-v1",
+    "block_request": "project-v1",
 }
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from selfrevision.config.errors import ConfigError
+from selfrevision.errors import ConfigError
 from selfrevision.report import write_report
 from selfrevision.report.page import DEFAULT_CARDS_PER_GROUP
 

@@ -22,16 +22,17 @@ from typing import Any
 
 import pyarrow.parquet as pq
 
-from selfrevision.distill.trace import BASE_STAGES
+from selfrevision.distill.records import shard_columns
+from selfrevision.distill.results import BASE_STAGES
 from selfrevision.io import list_shards
 from selfrevision.report import page
 from selfrevision.report.rundir import RunDir
 
 # Flags of an attempt that produced no revision (see selfrevision.distill.session.Session.revise).
 FAILED_ATTEMPT_FLAGS = {"empty_critique", "empty_revision", "unparsed_revision"}
-# The columns of the distill job's shards (pipelines.distill.SHARD_SCHEMA) a card or a chart uses.
-COLUMNS = ["example_id", "model", "image_path", "image_bytes", "request", "p0", "final_plan", "improved", "rounds",
-           "n_calls", "wall_time_s", "engine_time_s", "trace", "error"]
+# The columns of the distill job's shards a card or a chart uses.
+COLUMNS = shard_columns("example_id", "model", "image_path", "image_bytes", "request", "p0", "final_plan", "improved",
+                        "rounds", "n_calls", "wall_time_s", "engine_time_s", "trace", "error")
 
 
 def _reason(error: str | None) -> str:

@@ -1,18 +1,21 @@
 """The embodied suite's report: the paper's Table 4 (success by model, method and block count), the
 path-trace table when there is one, and a card per case with its initial and final scene.
 
-:func:`case_card` is also what ``gallery.html`` (:func:`selfrevision.sim.report.write_gallery`)
-is made of: the gallery links the images beside it, the report inlines them as thumbnails.
+:func:`case_card` is also what ``gallery.html`` (:func:`write_gallery`) is made of: the gallery
+links the images beside it, the report inlines them as thumbnails.
 """
 
 from __future__ import annotations
 
 import csv
+import html
 import io
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
+from selfrevision.io import write_text_atomic
 from selfrevision.report import page
 from selfrevision.report.rundir import RunDir
 
@@ -38,6 +41,19 @@ def case_card(record: dict[str, Any], image: Callable[[str], str | None]) -> str
             + (f"<p>{page.esc(record['error'])}</p>" if record.get("error") else "")
             + (f"<details><summary>plan</summary>{page.pre(record['plan'])}</details>" if record.get("plan") else ""))
     return page.card(record["key"], body, case_filters(record))
+
+
+def write_gallery(records: Sequence[dict], out_dir: str | Path, title: str = "Embodied cases") -> Path:
+    """``gallery.html``: every case, images linked relative to ``out_dir``, in the run reports' page style."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    note = (f"{len(records)} cases: initial and final scene, automatic verdict (score: lower is closer to the "
+            "goal's template; success at or below the threshold). Label cases in labels.csv.")
+    cases = page.filter_bar(map(case_filters, records)) + page.cards(
+        case_card(r, lambda rel: html.escape(rel)) for r in records)
+    gallery = out / "gallery.html"
+    write_text_atomic(gallery, page.render_page(title, str(out), [page.section("Cases", cases, note)]))
+    return gallery
 
 
 def _csv(run: RunDir, name: str) -> list[dict[str, str]]:

@@ -16,12 +16,13 @@ from typing import Any
 import pyarrow.parquet as pq
 
 from selfrevision.evaluate.judge import CRITERIA, side_of
+from selfrevision.evaluate.records import JUDGMENTS_FILE, RESULTS_JSON, judgment_columns
 from selfrevision.report import page
 from selfrevision.report.rundir import RunDir
 
-# The columns of the evaluate job's judgments.parquet (selfrevision.evaluate.suites.JUDGMENT_COLUMNS) a card shows.
-JUDGMENT_COLUMNS = ["dataset", "label", "key", "image_path", "request", "target_plan", "baseline_plan", "identical",
-                    *CRITERIA, "orders"]
+# The columns of the evaluate job's judgments.parquet a card shows.
+JUDGMENT_COLUMNS = judgment_columns("dataset", "label", "key", "image_path", "request", "target_plan", "baseline_plan",
+                                    "identical", *CRITERIA, "orders")
 
 
 def _side(order: dict[str, Any], criterion: str) -> str:
@@ -81,7 +82,7 @@ def _filters(row: dict[str, Any], disagree: list[str]) -> dict[str, Any]:
 
 def build(run: RunDir, summary: dict[str, Any], cards_per_group: int = page.DEFAULT_CARDS_PER_GROUP) -> str:
     subtitle = f"evaluate · {run.location} · status {summary.get('status', '?')} · suite {summary.get('suite', '?')}"
-    results = run.json("results.json")
+    results = run.json(RESULTS_JSON)
     if results is None:
         agreement = run.text("agreement.md")
         body = page.pre(agreement) if agreement else page.key_values(summary)
@@ -90,8 +91,8 @@ def build(run: RunDir, summary: dict[str, Any], cards_per_group: int = page.DEFA
     intervals = [(f"{c['dataset']} · {c['group']} · {c['label']}", c["criteria"]["Overall"]["imp"] or 0.0,
                   *(c["criteria"]["Overall"].get("imp_ci95") or [None, None])) for c in comparisons]
     sample = page.Sample(cards_per_group)
-    if run.exists("judgments.parquet"):
-        parquet = pq.ParquetFile(run.open("judgments.parquet"))
+    if run.exists(JUDGMENTS_FILE):
+        parquet = pq.ParquetFile(run.open(JUDGMENTS_FILE))
         names = [c for c in JUDGMENT_COLUMNS if c in parquet.schema_arrow.names]
         for batch in parquet.iter_batches(batch_size=512, columns=names):
             for row in batch.to_pylist():

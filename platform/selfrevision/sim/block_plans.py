@@ -55,7 +55,7 @@ def plan_section(text: str) -> str:
     return re.sub(r"<layout>.*?(</layout>|$)", "", text, flags=re.IGNORECASE | re.DOTALL)
 
 
-def plan_steps(text: str) -> list[str]:
+def block_plan_steps(text: str) -> list[str]:
     """The plan's steps as separate strings (numbering removed)."""
     chunks = []
     for line in plan_section(text).splitlines():
@@ -83,7 +83,7 @@ def find_coordinate(text: str) -> tuple[float, float, int] | None:
 def parse_block_plan(text: str) -> ParsedPlan:
     """The move actions of a plan, in order, and the steps that could not be read."""
     plan = ParsedPlan()
-    for step in plan_steps(text):
+    for step in block_plan_steps(text):
         coord = find_coordinate(step)
         blocks = block_mentions(step[: coord[2]]) if coord else []
         if not blocks:

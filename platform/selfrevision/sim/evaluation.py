@@ -71,7 +71,7 @@ class CaseRecord:
     code: str | None = None
 
 
-def slug(text: str) -> str:
+def file_slug(text: str) -> str:
     """A file-name-safe form of a model, method, scene or goal name."""
     return re.sub(r"[^A-Za-z0-9_.-]+", "-", text).strip("-") or "x"
 
@@ -81,7 +81,7 @@ class _Images:
 
     def __init__(self, out_dir: Path | None, world: BlockWorld, *parts: str):
         self.out_dir, self.world = out_dir, world
-        self.folder = out_dir.joinpath("images", *map(slug, parts)) if out_dir else None
+        self.folder = out_dir.joinpath("images", *map(file_slug, parts)) if out_dir else None
 
     def save(self, name: str) -> str | None:
         if self.folder is None:
@@ -212,7 +212,7 @@ def render_initial_images(cases: Sequence[Case], config: EmbodiedConfig, out_dir
             if case.scene.name in paths:
                 continue
             world.reset(case.blocks)
-            path = folder / f"{slug(case.scene.name)}.png"
+            path = folder / f"{file_slug(case.scene.name)}.png"
             Image.fromarray(world.render().rgb).save(path)
             paths[case.scene.name] = str(path)
     return paths

@@ -4,8 +4,8 @@
   as ``block_success.csv`` and ``block_success.md``.
 - :func:`write_trace_table`: the per-step trace success rate by model and method
   (``trace_success.csv`` / ``.md``).
-- :func:`write_gallery`: ``gallery.html``, the initial and final image of every case with the
-  automatic verdict, so a person can check the scorer, and ``labels.csv``, a label sheet.
+- :func:`write_label_sheet`: ``labels.csv``, a label sheet for the cases that ``gallery.html``
+  (:func:`selfrevision.report.embodied.write_gallery`) shows, so a person can check the scorer.
 - Human labels: a CSV with columns ``key`` and ``human_label`` (``1``/``0``, ``yes``/``no``,
   ``true``/``false``, ``success``/``failure``; blank = not labelled; other columns such as
   ``rater`` or ``notes`` are ignored). ``key`` is a record's ``model/method/scene/goal`` key, as
@@ -16,18 +16,15 @@
 from __future__ import annotations
 
 import csv
-import html
 import io
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from selfrevision.config import ConfigError
-from selfrevision.evaluate.agreement import cohen_kappa
+from selfrevision.errors import ConfigError
 from selfrevision.io import write_json_atomic, write_text_atomic
-from selfrevision.report import page
-from selfrevision.report.embodied import case_card, case_filters
+from selfrevision.stats import cohen_kappa
 
 _TRUE = {"1", "yes", "y", "true", "t", "success", "pass"}
 _FALSE = {"0", "no", "n", "false", "f", "failure", "fail"}
@@ -105,22 +102,16 @@ def _write_csv(path: Path, rows: list[dict], fields: list[str]) -> None:
     write_text_atomic(path, buffer.getvalue())
 
 
-def write_gallery(records: Sequence[dict], out_dir: str | Path, title: str = "Embodied cases") -> dict[str, Path]:
-    """``gallery.html`` (every case, images linked relative to ``out_dir``, in the run reports' page
-    style) and ``labels.csv``, a sheet to label."""
+def write_label_sheet(records: Sequence[dict], out_dir: str | Path) -> Path:
+    """``labels.csv``: a sheet to label, one row per case, read back by :func:`read_human_labels`
+    (the cases' pictures are in ``gallery.html``, :func:`selfrevision.report.embodied.write_gallery`)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    note = (f"{len(records)} cases: initial and final scene, automatic verdict (score: lower is closer to the "
-            "goal's template; success at or below the threshold). Label cases in labels.csv.")
-    cases = page.filter_bar(map(case_filters, records)) + page.cards(
-        case_card(r, lambda rel: html.escape(rel)) for r in records)
-    gallery = out / "gallery.html"
-    write_text_atomic(gallery, page.render_page(title, str(out), [page.section("Cases", cases, note)]))
     sheet = out / "labels.csv"
     _write_csv(sheet, [{"key": r["key"], "goal": r["goal"], "auto_success": int(bool(r["auto_success"])),
                         "human_label": "", "notes": ""} for r in records],
                ["key", "goal", "auto_success", "human_label", "notes"])
-    return {"gallery": gallery, "labels": sheet}
+    return sheet
 
 
 def read_human_labels(path: str | Path) -> dict[str, bool]:

@@ -280,7 +280,7 @@ def run_policy_code(code: str, world: BlockWorld, settings: SandboxSettings | No
 
 
 def main(argv: list[str] | None = None) -> int:
-    from selfrevision.config import ConfigError
+    from selfrevision.errors import ConfigError
     from selfrevision.sim.config import load_embodied_config
     from selfrevision.sim.scenes import scene_blocks
 

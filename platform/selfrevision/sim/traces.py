@@ -1,7 +1,7 @@
 """HAMSTER-style path traces: parse, draw and score a gripper path for each plan step.
 
-A path predictor (an OpenAI-compatible HAMSTER server, or any VLM prompted with
-:data:`TRACE_PROMPT`) answers in HAMSTER's format::
+A path predictor (an OpenAI-compatible HAMSTER server, or any VLM prompted with the registry's
+``gripper_path`` prompt) answers in HAMSTER's format::
 
     <ans>[(0.52, 0.41), (0.50, 0.63), <action>Close Gripper</action>, (0.41, 0.52), <action>Open Gripper</action>]</ans>
 
@@ -19,7 +19,7 @@ scored in the block world on the image the step starts from (:func:`score_path`)
 Steps that name no block produce no trace and are left out (as the paper leaves out "Move to"
 steps). :func:`ground_truth_path` draws the path the simulator's arm takes, to check the scorer.
 The flow for a suite is :func:`prepare_trace_steps` (simulate, save each step's image and
-masks), :func:`predict_paths` (one batched engine call) and :func:`score_trace_steps`.
+masks), :func:`predict_block_paths` (one query per step, all in flight together) and :func:`score_trace_steps`.
 """
 
 from __future__ import annotations
@@ -34,22 +34,14 @@ from typing import Literal
 import numpy as np
 from PIL import Image, ImageDraw
 
-from selfrevision.engines import ChatRequest, Engine, SamplingParams, image_part, user_message
-from selfrevision.sim.block_plans import block_mentions, find_coordinate, plan_steps
+from selfrevision.engines import Engine, SamplingParams
+from selfrevision.engines.asker import Asker, Query, as_text
+from selfrevision.prompts import get_prompt
+from selfrevision.sim.block_plans import block_mentions, block_plan_steps, find_coordinate
 from selfrevision.sim.config import EmbodiedConfig, TraceSettings
-from selfrevision.sim.evaluation import case_key, slug
+from selfrevision.sim.evaluation import case_key, file_slug
 from selfrevision.sim.scenes import Case
 from selfrevision.sim.world import ActionError, BlockWorld, Camera, TableFrame
-
-TRACE_PROMPT = """The picture shows a table seen by a robot's camera. The robot's gripper must carry out
-this step: <quest>{step}</quest>
-
-Give the gripper's path in the picture as a list of points between <ans> and </ans>. Each point is
-(x, y), where x and y are fractions of the picture's width and height between 0 and 1, measured
-from the top-left corner (x to the right, y down). Put <action>Close Gripper</action> where the
-gripper closes on an object and <action>Open Gripper</action> where it lets go. For example:
-<ans>[(0.52, 0.40), (0.50, 0.62), <action>Close Gripper</action>, (0.47, 0.45), (0.30, 0.58),
-<action>Open Gripper</action>]</ans>"""
 
 _NUMBER = r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?"
 _ANSWER = re.compile(r"<ans>(.*?)(?:</ans>|$)", re.DOTALL | re.IGNORECASE)
@@ -261,7 +253,7 @@ def ground_truth_path(world: BlockWorld, target: StepTarget) -> list[PathItem]:
 
 
 @dataclass
-class TraceStep:
+class PathCase:
     """One plan step ready for a path predictor: its image, its masks and the true path."""
 
     key: str
@@ -300,15 +292,15 @@ def prepare_trace_steps(cases: Sequence[Case], plans: Sequence[str], config: Emb
     try:
         for case, plan in zip(cases, plans, strict=True):
             world.reset(case.blocks)
-            folder = out.joinpath("traces", *(slug(p) for p in (model, method, case.scene.name, case.goal.slug)))
+            folder = out.joinpath("traces", *(file_slug(p) for p in (model, method, case.scene.name, case.goal.slug)))
             folder.mkdir(parents=True, exist_ok=True)
             index = 0
-            for text in plan_steps(plan):
+            for text in block_plan_steps(plan):
                 target = parse_step(text)
                 if target is None:
                     continue
                 index += 1
-                step = TraceStep(case_key(model, method, case.case_id), case.case_id, model, method, case.n_blocks,
+                step = PathCase(case_key(model, method, case.case_id), case.case_id, model, method, case.n_blocks,
                                  index, text, asdict(target), None, "", "", "")
                 render = world.render(segmentation=True)
                 try:
@@ -336,17 +328,16 @@ def prepare_trace_steps(cases: Sequence[Case], plans: Sequence[str], config: Emb
     return steps
 
 
-def predict_paths(engine: Engine, steps: Sequence[dict], out_dir: str | Path,
+def predict_block_paths(engine: Engine, steps: Sequence[dict], out_dir: str | Path,
                   settings: TraceSettings | None = None) -> list[str]:
-    """Ask ``engine`` for each step's path (one batched call); a failed generation gives ``""``."""
+    """Ask ``engine`` for each step's path (one query per step); a failed generation gives ``""``."""
     settings = settings or TraceSettings()
-    sampling = SamplingParams(max_tokens=settings.max_tokens)
-    requests = []
-    for step in steps:
-        image = Image.open(Path(out_dir) / step["image"]).convert("RGB")
-        requests.append(ChatRequest([user_message(image_part(image), TRACE_PROMPT.format(step=step["text"]))],
-                                    sampling))
-    return [g.text if g.finish_reason != "error" else "" for g in engine.generate(requests)]
+    prompt = get_prompt("gripper_path")
+    queries = [Query(str(i), prompt.render(step=step["text"]),
+                     image=Image.open(Path(out_dir) / step["image"]).convert("RGB")) for i, step in enumerate(steps)]
+    answers = Asker(engine, SamplingParams(max_tokens=settings.max_tokens),
+                    concurrency=max(len(queries), 1)).ask(queries, as_text)
+    return [answers[q.key].reply for q in queries]
 
 
 @dataclass

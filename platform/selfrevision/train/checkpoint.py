@@ -27,18 +27,14 @@ from transformers.trainer_utils import PREFIX_CHECKPOINT_DIR
 from selfrevision.io import write_json_atomic
 from selfrevision.io.filesystems import resolve_filesystem
 from selfrevision.models.hub_layout import INDEX_SUFFIX, copy_safetensors, rename_index, renamer
+from selfrevision.train.records import METADATA_FILE
 
-METADATA_FILE = "selfrevision.json"
 # The folder inside a Ray Train checkpoint that holds the Hugging Face checkpoint.
 HF_SUBDIR = "checkpoint"
 # Resume state, needed to continue training but not to load the model.
 RESUME_STATE = ("global_step*", "latest", "zero_to_fp32.py", "zero_to_torch.py", "optimizer.pt", "scheduler.pt",
                 "rng_state*.pth", "training_args.bin", "trainer_state.json")
 WEIGHTS = ("model.safetensors", "model.safetensors.index.json", "pytorch_model.bin", "pytorch_model.bin.index.json")
-
-
-def read_metadata(folder: str | Path) -> dict[str, Any]:
-    return json.loads((Path(folder) / METADATA_FILE).read_text())
 
 
 class MetadataCallback(TrainerCallback):

@@ -10,12 +10,11 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field
 
-from selfrevision.config.schema import JobConfig, StrictModel
+from selfrevision.config.schema import JobConfig, ModelConfig, StrictModel
 from selfrevision.prompts import SystemPrompt
-
-PromptFormat = Literal["bare_request", "planning_instruction"]
+from selfrevision.train.records import PromptFormat
 
 
 class TrainDataConfig(StrictModel):
@@ -101,21 +100,17 @@ class TrainConfig(JobConfig):
     """``conf/train.yaml``: ``input`` is a distill run folder (or its ``<model>/shards`` folder)."""
 
     seed: int = 42
+    # The one model fine-tuned (its name is also the distill model folder read under ``input``);
+    # ``model=PATH`` on the command line sets ``model.path`` and keeps its other settings.
+    model: ModelConfig = Field(default_factory=ModelConfig)
     data: TrainDataConfig = Field(default_factory=TrainDataConfig)
     optim: OptimConfig = Field(default_factory=OptimConfig)
     scaling: ScalingSettings = Field(default_factory=ScalingSettings)
     checkpoint: CheckpointSettings = Field(default_factory=CheckpointSettings)
 
-    @model_validator(mode="after")
-    def _one_model(self) -> TrainConfig:
-        if len(self.models) != 1:
-            raise ValueError("models: the train job fine-tunes exactly one model (set model=PATH)")
-        return self
-
-    @property
-    def model_cfg(self):
-        return self.models[0]
+    def models_in_use(self) -> list[tuple[str, ModelConfig]]:
+        return [("model", self.model)]
 
     @property
     def max_pixels(self) -> int:
-        return self.data.max_pixels or self.model_cfg.local.max_pixels
+        return self.data.max_pixels or self.model.local.max_pixels

@@ -23,17 +23,20 @@ from typing import Any
 
 import torch
 
-from selfrevision.config.errors import ConfigError
 from selfrevision.data.images import load_image
+from selfrevision.distill.records import shard_columns
 from selfrevision.engines.image_cache import fit_pixel_budget
+from selfrevision.errors import ConfigError
 from selfrevision.io import list_shards, read_shards, shard_schema
 from selfrevision.io.filesystems import join_uri
 from selfrevision.prompts import PromptTemplate, get_prompt, system_prompt_text
 from selfrevision.train.config import TrainConfig, TrainDataConfig
 
 IGNORE_INDEX = -100
-SHARD_COLUMNS = ["example_id", "image_path", "image_bytes", "request", "strategy", "final_plan", "improved",
-                 "error"]
+# The distill shard columns examples are built from, and those without which a shard is no distill output.
+SHARD_COLUMNS = shard_columns("example_id", "image_path", "image_bytes", "request", "strategy", "final_plan",
+                              "improved", "error")
+REQUIRED_COLUMNS = shard_columns("example_id", "request", "final_plan", "error")
 # Per-token tensors of a batch: [batch, sequence] and cut together when completions are capped.
 SEQUENCE_KEYS = ("input_ids", "attention_mask", "labels", "token_type_ids", "mm_token_type_ids")
 
@@ -171,12 +174,12 @@ def load_splits(cfg: TrainConfig) -> Splits:
     """Read the distill shards, keep rows by ``data.keep`` and split off the dev set."""
     data = cfg.data
     spec = prompt_spec(data)
-    shards = resolve_shards(cfg.input, data.source_model or cfg.model_cfg.name)
+    shards = resolve_shards(cfg.input, data.source_model or cfg.model.name)
     # Only the columns examples need, never the large trace column; shards may lack some of them.
     schema = shard_schema(shards)
     present = set(schema.names) if schema is not None else set()
     table = read_shards(shards, columns=[c for c in SHARD_COLUMNS if c in present])
-    missing = {"example_id", "request", "final_plan", "error"} - set(table.column_names)
+    missing = set(REQUIRED_COLUMNS) - set(table.column_names)
     if missing:
         raise ConfigError(f"input {shards!r}: shards lack the columns {sorted(missing)}; is this a distill run?")
     rows = table.to_pylist()

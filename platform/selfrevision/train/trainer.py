@@ -200,18 +200,18 @@ def build_sft_trainer(cfg: TrainConfig, splits: Splits, learning_rate: float, ou
         # Join DeepSpeed's comm layer to Ray Train's process group before the model loads: ZeRO-3
         # partitions at load time by world size (accelerate does this itself only on GPUs).
         ds.init_distributed(auto_mpi_discovery=False)
-    model_path = resolve_model_path(cfg.model_cfg.path)
+    model_path = resolve_model_path(cfg.model.path)
     processor = AutoProcessor.from_pretrained(model_path)
     model = AutoModelForImageTextToText.from_pretrained(
         model_path, dtype=torch.bfloat16 if args.bf16 else torch.float32,
-        attn_implementation=cfg.model_cfg.local.attn_implementation,
+        attn_implementation=cfg.model.local.attn_implementation,
     )
     if cfg.optim.freeze_vision_tower:
         freeze_vision_tower(model)
     trainer = SFTTrainer(
         model=model, args=args, processing_class=processor,
         data_collator=PlanCollator(processor, cfg.data.max_completion_tokens, cfg.max_pixels,
-                                   cfg.model_cfg.local.min_pixels),
+                                   cfg.model.local.min_pixels),
         train_dataset=Dataset.from_list(splits.train),
         eval_dataset=Dataset.from_list(splits.dev) if splits.dev else None,
         callbacks=callbacks,
@@ -233,7 +233,7 @@ def train_loop_per_worker(config: dict[str, Any]) -> dict[str, Any]:
     splits: Splits = ray.get(config["splits"])
     learning_rate = config["learning_rate"]
     rank = ray.train.get_context().get_world_rank()
-    metadata = {**splits.spec.metadata(), "base_model": cfg.model_cfg.path, "learning_rate": learning_rate,
+    metadata = {**splits.spec.metadata(), "base_model": cfg.model.path, "learning_rate": learning_rate,
                 "max_pixels": cfg.max_pixels, "max_completion_tokens": cfg.data.max_completion_tokens,
                 "run_name": cfg.run_name}
     with contextlib.ExitStack() as stack:

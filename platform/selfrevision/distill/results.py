@@ -1,4 +1,4 @@
-"""What goes in and what comes out of the loop: examples, per-call trace steps, results.
+"""What goes in and what comes out of the loop: examples, per-call trace steps, results, totals.
 
 The trace keeps every call an example made, in order, with its raw output and how it was read,
 so any result can be audited ("why was this revision accepted?") and any analysis of the loop
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from PIL import Image
@@ -84,6 +84,12 @@ class LoopResult:
     final_parsed: bool | None = None
     error: str | None = None
 
+    @classmethod
+    def failure(cls, example_id: str, request: str, strategy: str, reason: str) -> LoopResult:
+        """An example that never reached the loop (an unreadable image, an empty request): no calls."""
+        return cls(example_id=example_id, strategy=strategy, request=request, p0=None, final_plan=None,
+                   improved=False, rounds=0, trace=[], wall_time_s=0.0, engine_time_s=0.0, error=reason)
+
     @property
     def n_calls(self) -> int:
         return len(self.trace)
@@ -128,7 +134,9 @@ class LoopResult:
             "p0_parsed": self.p0_parsed,
             "final_parsed": self.final_parsed,
             "flags": json.dumps(self.flags),
-            "trace": json.dumps([asdict(s) for s in self.trace], ensure_ascii=False),
+            # vars(): a step's fields in declaration order (its __init__ sets them in that order), as
+            # asdict gives them but without its deep copy, the larger part of a row's cost.
+            "trace": json.dumps([vars(s) for s in self.trace], ensure_ascii=False),
             "error": self.error,
         }
 

@@ -225,7 +225,7 @@ def run(scale: float = 1.0, reps: int = 1) -> dict[str, Any]:
                                         "mean_s": round(capped_lognormal_mean(MEDIAN_S, SIGMA, CAP_S), 4)}}
     report["run_examples"] = measure(run_examples, examples=examples)
     report["lockstep"] = measure(run_examples_lockstep, examples=examples)
-    from selfrevision.benchmarks import latency_job  # the same server through the whole distill job
+    from benchmarks import latency_job  # the same server through the whole distill job
 
     report["distill_job"] = latency_job.run(scale)
     report["steady_busy_share"] = report["run_examples"]["steady"]["busy_share"]

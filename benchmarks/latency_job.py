@@ -1,7 +1,7 @@
 """The ``latency`` suite through the whole distill job: Ray Data, one replica, a slow remote teacher.
 
-The same server and lane accounting as :mod:`selfrevision.benchmarks.latency` (a local
-OpenAI-compatible :class:`~selfrevision.benchmarks.latency.DelayedChatServer`, lognormal delays with
+The same server and lane accounting as :mod:`benchmarks.latency` (a local
+OpenAI-compatible :class:`~benchmarks.latency.DelayedChatServer`, lognormal delays with
 median 0.4 s, sigma 0.6, capped at 5 s; 64 request lanes; ``crv`` with ``loop.max_active`` 64), but
 the examples go through :func:`pipelines.distill_job.run_distill`: read, resolve, the replica's
 async actor, shards. Two contenders:
@@ -27,13 +27,14 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from selfrevision.benchmarks.latency import CAP_S, LANES, MEDIAN_S, SIGMA, DelayedChatServer, lane_phases
+from benchmarks.latency import CAP_S, LANES, MEDIAN_S, SIGMA, DelayedChatServer, lane_phases
 from selfrevision.config.loader import load_config
 from selfrevision.config.schema import ModelConfig
 from selfrevision.engines import build_engine
 from selfrevision.engines.base import ChatRequest, DelegatingEngine, Engine, Generation, texts_in
+from selfrevision.paths import conf_dir
 from selfrevision.prompts import get_prompt
-from selfrevision.runtime import RunContext, conf_dir
+from selfrevision.runtime import RunContext
 
 EXAMPLES = 256
 CONTENDERS = {"job": [], "one_batch": ["examples_per_batch=16", "models.0.max_concurrent_batches=1"]}
@@ -72,7 +73,7 @@ def logged_engine(path: str, model: ModelConfig) -> Engine:
 
 def write_pairs(folder: Path, n: int) -> Path:
     """``n`` pairs over 8 small scenes, each with its own request (distinct example ids)."""
-    from selfrevision.benchmarks.distill import request, scene
+    from benchmarks.distill import request, scene
 
     folder.mkdir(parents=True, exist_ok=True)
     with open(folder / "requests.csv", "w", newline="") as handle:
@@ -89,7 +90,8 @@ def measure_job(pairs: Path, work: Path, name: str, overrides: list[str]) -> dic
     """One contender: the distill job over ``pairs`` against a fresh server."""
     import ray
 
-    from pipelines.distill_job import DistillConfig, run_distill
+    from pipelines.distill_job import run_distill
+    from selfrevision.distill.config import DistillConfig
 
     owns_ray = not ray.is_initialized()
     work.mkdir(parents=True, exist_ok=True)

@@ -9,7 +9,7 @@ parsing, the async actor, rows, shards, the driver's bookkeeping. Reported:
 
 - ``items_per_s`` through Ray Data (the job's wall time, from the call to its summary);
 - peak RSS of the driver and of all Ray processes at 16K and 160K (the prepare suite's
-  :class:`~selfrevision.benchmarks.prepare.MemorySampler`) and their 160K/16K ratio (target <= 1.3:
+  :class:`~benchmarks.prepare.MemorySampler`) and their 160K/16K ratio (target <= 1.3:
   the jobs stream, so memory must not grow with the input);
 - the number and total size of the shards written;
 - ``resume_scan_s``: :func:`selfrevision.io.scan_done_ids` over the 160K run's shards, what a
@@ -32,11 +32,12 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from selfrevision.benchmarks.prepare import FILTER_KEEP, GOALS, MemorySampler, write_dataset
+from benchmarks.prepare import FILTER_KEEP, GOALS, MemorySampler, write_dataset
 from selfrevision.config.loader import load_config
 from selfrevision.config.schema import ModelConfig
 from selfrevision.engines.base import ChatRequest, ChoiceScores, Engine, EngineError, Generation, texts_in
-from selfrevision.runtime import RunContext, conf_dir
+from selfrevision.paths import conf_dir
+from selfrevision.runtime import RunContext
 
 DISTILL_SIZES = (16_000, 160_000)
 PREPARE_SIZE = 160_000
@@ -76,7 +77,7 @@ class InstantEngine(Engine):
 
 def write_pairs(root: Path, n: int, files: int = 16) -> Path:
     """``n`` distill pairs as ``files`` parquet files: 8 small scenes, a distinct request per row."""
-    from selfrevision.benchmarks.distill import request, scene
+    from benchmarks.distill import request, scene
 
     root.mkdir(parents=True, exist_ok=True)
     images = []
@@ -120,7 +121,8 @@ def _measured(run, *args) -> tuple[float, dict, dict[str, Any]]:
 
 def run_distill_once(pairs: Path, n: int, work: Path) -> dict[str, Any]:
     """The distill job over the ``n`` pairs in ``pairs``, with the job's defaults but the model."""
-    from pipelines.distill_job import DistillConfig, run_distill
+    from pipelines.distill_job import run_distill
+    from selfrevision.distill.config import DistillConfig
     from selfrevision.io import scan_done_ids
 
     name = f"distill-{n}-{time.monotonic_ns()}"

@@ -8,7 +8,7 @@ compares equal work; the report carries each side's call and token counts to sho
 
 vLLM lives in its own environment (``.venv-vllm``, built by ``infra/setup-vllm-env.sh``; override
 with ``SELFREVISION_VLLM_PYTHON``), so each contender runs as a worker subprocess of its
-environment's Python (``python -m selfrevision.benchmarks.engines --engine ...``), which prints one
+environment's Python (``python -m benchmarks.engines --engine ...``), which prints one
 JSON line. The transformers side uses the Python running the suite. Each worker loads its engine,
 warms it up on one example (vLLM's first call initialises its kernels), then runs all examples
 ``reps`` times; engine start-up is reported apart from the timed runs. Both run with one torch
@@ -35,7 +35,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from selfrevision.runtime import REPO_ROOT
+from selfrevision.paths import REPO_ROOT
 
 MODEL = "tiny:qwen2_5_vl"
 EXAMPLES_AT_SCALE_1 = 8
@@ -126,7 +126,7 @@ def run_worker(command: list[str]) -> dict:
 
 
 def _worker(python: Path, engine: str, path: str, n: int, reps: int, prefix_caching: bool = True) -> dict:
-    command = [str(python), "-m", "selfrevision.benchmarks.engines", "--engine", engine, "--model", path,
+    command = [str(python), "-m", "benchmarks.engines", "--engine", engine, "--model", path,
                "--examples", str(n), "--reps", str(reps)]
     if not prefix_caching:
         command.append("--no-prefix-caching")

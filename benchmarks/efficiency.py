@@ -11,7 +11,7 @@ sits idle. Two measurements on the distill suite's workload, alternating, ``reps
   the results into rows and writes the shard.
 
 The engine share is the summed wall time of the engine calls (:class:`TimedEngine`, wrapped
-right around the real engine, so even :class:`~selfrevision.benchmarks.distill.StructuredReplies`
+right around the real engine, so even :class:`~benchmarks.distill.StructuredReplies`
 counts as overhead) over the wall time of the whole run. The worker is built in this process; it
 needs a Ray runtime context, so a local Ray instance is started if none is running.
 """
@@ -30,8 +30,8 @@ from typing import Any
 
 import pandas as pd
 
-from selfrevision.benchmarks import distill as workload
-from selfrevision.benchmarks.harness import alternate
+from benchmarks import distill as workload
+from benchmarks.harness import alternate
 from selfrevision.config.schema import ModelConfig
 from selfrevision.distill import LoopConfig, LoopExample, run_examples
 from selfrevision.engines import ChatRequest, ChoiceScores, DelegatingEngine, Engine, Generation, build_engine

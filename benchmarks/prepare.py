@@ -34,8 +34,9 @@ import psutil
 from selfrevision.config.loader import load_config
 from selfrevision.config.schema import ModelConfig
 from selfrevision.engines.base import ChatRequest, ChoiceScores, Engine, EngineError, Generation, texts_in
+from selfrevision.paths import conf_dir
 from selfrevision.prepare.config import PrepareConfig
-from selfrevision.runtime import RunContext, conf_dir
+from selfrevision.runtime import RunContext
 
 SIZES = (1_000, 10_000)
 TARGET_RATIO = 1.3
@@ -134,21 +135,30 @@ def _jpeg(image) -> bytes:
 
 
 class MemorySampler(threading.Thread):
-    """Peak RSS of this process (the driver) and of all its descendant processes (the Ray instance)."""
+    """Peak RSS of this process (the driver) and of all its descendant processes (the Ray instance).
 
-    def __init__(self, interval_s: float = 0.05) -> None:
+    RSS is read every ``interval_s``; the list of descendants only every ``relist_s``, as listing
+    them reads every process of the machine (psutil's parent map): at every sample that cost the
+    measured job a tenth of a core on a busy machine.
+    """
+
+    def __init__(self, interval_s: float = 0.05, relist_s: float = 1.0) -> None:
         super().__init__(daemon=True)
         self.interval_s = interval_s
+        self.relist_s = relist_s
         self.driver = self.workers = self.total = self.processes = 0
         self._stop_event = threading.Event()
         self._me = psutil.Process()
 
     def run(self) -> None:
+        children: list[psutil.Process] = []
+        listed = float("-inf")
         while not self._stop_event.is_set():
+            if time.monotonic() - listed >= self.relist_s:
+                children, listed = self._me.children(recursive=True), time.monotonic()
+                self.processes = max(self.processes, len(children))
             driver = self._me.memory_info().rss
             workers = 0
-            children = self._me.children(recursive=True)
-            self.processes = max(self.processes, len(children))
             for child in children:
                 try:
                     workers += child.memory_info().rss

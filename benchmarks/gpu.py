@@ -10,7 +10,7 @@ Per model size:
   keys, so it includes preprocessing and vision encoding, as the first call of an example does.
   Batch sizes run round-robin ``reps`` times; the figures are medians.
 - ``loop``: the distill suite's comparison (the platform's batched loop against the reference
-  style, see :mod:`selfrevision.benchmarks.distill`) on this model. In bf16, padding noise can flip
+  style, see :mod:`benchmarks.distill`) on this model. In bf16, padding noise can flip
   a greedy near-tie, so ``same_outputs`` is informative here, not a requirement.
 
 :func:`run` (the ``gpu`` suite of ``jobs/benchmark.py``) only runs where CUDA is available;
@@ -27,8 +27,8 @@ from typing import Any
 
 import torch
 
-from selfrevision.benchmarks import distill as workload
-from selfrevision.benchmarks.harness import alternate
+from benchmarks import distill as workload
+from benchmarks.harness import alternate
 from selfrevision.config.schema import ModelConfig
 from selfrevision.engines import ChatRequest, Engine, SamplingParams, build_engine, image_part, user_message
 from selfrevision.models.tiny import resolve_model_path

@@ -21,7 +21,7 @@ Torch runs with the thread count Ray gives a model actor (``ModelConfig.num_cpus
 so the figures are those of one DistillWorker replica.
 
 The platform's production engine is vLLM (continuous batching, prefix caching). Where its
-environment exists (``.venv-vllm``, see :mod:`selfrevision.benchmarks.engines`), the suite also runs
+environment exists (``.venv-vllm``, see :mod:`benchmarks.engines`), the suite also runs
 the comparison with the platform's loop on vLLM and the reference style on transformers, both in
 one worker process of that environment on the same checkpoint (greedy vLLM and transformers give
 the same tokens, so ``same_outputs`` still holds), and reports it under ``vllm``.
@@ -41,8 +41,8 @@ from typing import Any
 import torch
 from PIL import Image, ImageDraw
 
-from selfrevision.benchmarks import engines as engine_suite
-from selfrevision.benchmarks.harness import alternate, throughput_ratio
+from benchmarks import engines as engine_suite
+from benchmarks.harness import alternate, throughput_ratio
 from selfrevision.config.schema import ModelConfig
 from selfrevision.distill import LoopConfig, LoopExample, LoopResult, run_examples, run_examples_one_by_one
 from selfrevision.engines import ChatRequest, DelegatingEngine, Engine, Generation, build_engine
@@ -215,7 +215,7 @@ def run_vllm_worker(path: str, n: int, max_tokens: int, reps: int) -> dict[str, 
     """:func:`vllm_comparison` in a worker of the vLLM environment, or why it was skipped."""
     if missing := engine_suite.vllm_missing():
         return missing
-    command = [str(engine_suite.vllm_python()), "-m", "selfrevision.benchmarks.distill", "--model", path,
+    command = [str(engine_suite.vllm_python()), "-m", "benchmarks.distill", "--model", path,
                "--examples", str(n), "--max-tokens", str(max_tokens), "--reps", str(reps)]
     return engine_suite.run_worker(command)
 

@@ -1,9 +1,9 @@
 """Benchmark suites run by ``jobs/benchmark.py``.
 
-Each suite is a module ``selfrevision.benchmarks.<suite>`` with a function
+Each suite is a module ``benchmarks.<suite>`` with a function
 ``run(scale: float, reps: int) -> dict`` returning JSON-ready figures; ``scale=1`` is the full size,
 tests call it with a small scale so the harness cannot rot. Side-by-side comparisons use
-:func:`selfrevision.benchmarks.harness.alternate` so both contenders see the same machine state.
+:func:`benchmarks.harness.alternate` so both contenders see the same machine state.
 """
 
 SUITES = ("distill", "efficiency", "engines", "prepare", "overhead", "latency", "gpu")
