@@ -24,7 +24,10 @@ The platform's production engine is vLLM (continuous batching, prefix caching). 
 environment exists (``.venv-vllm``, see :mod:`benchmarks.engines`), the suite also runs
 the comparison with the platform's loop on vLLM and the reference style on transformers, both in
 one worker process of that environment on the same checkpoint (greedy vLLM and transformers give
-the same tokens, so ``same_outputs`` still holds), and reports it under ``vllm``.
+the same tokens, so ``same_outputs`` still holds), and reports it under ``vllm``, with
+``engine_steps``: how busy the platform kept vLLM (requests per step, over the run and its steady
+state) and ``ratio_ceiling``, the reference's time over the time spent inside vLLM's steps, which
+no scheduling of the loop can beat on that engine.
 """
 
 from __future__ import annotations
@@ -153,13 +156,39 @@ def trace_signature(results: Sequence[LoopResult]) -> dict[str, tuple]:
     }
 
 
+def steady_end(n: int, max_active: int) -> int:
+    """How many results a run of ``n`` examples, ``max_active`` at a time, has yielded when its steady
+    state ends: the first example to finish after the last one was admitted (from then on fewer are
+    in flight, the ramp-down of a finite input)."""
+    return max(1, n - max_active + 1)
+
+
+def engine_steps(engine: Engine, results: Iterator[LoopResult], n: int, max_active: int,
+                 into: dict[str, list]) -> list[LoopResult]:
+    """Drain ``results``; where ``engine`` reports its steps (vLLM), append to ``into`` how it was
+    kept busy over the whole run and over its steady state (:func:`steady_end`)."""
+    if not hasattr(engine, "step_stats"):
+        return list(results)
+    before, steady, out = engine.step_stats(), None, []
+    for result in results:
+        out.append(result)
+        if len(out) == steady_end(n, max_active):
+            steady = engine.step_stats() - before
+    whole = engine.step_stats() - before
+    into["whole"].append(whole.summary(engine.max_num_seqs))
+    into["steady"].append((steady or whole).summary(engine.max_num_seqs))
+    return out
+
+
 def compare_loops(engine: Engine, items: Sequence[LoopExample], cfg: LoopConfig, reps: int,
                   reference_engine: Engine | None = None) -> dict[str, Any]:
     """Examples/s of the platform's loop on ``engine`` and the reference style (on
-    ``reference_engine``, by default the same one), alternating; same-output check."""
+    ``reference_engine``, by default the same one), alternating; same-output check. On vLLM also
+    how busy the platform kept it: its steps, the time inside them and the sequences per step."""
     engines = {"platform": engine, "reference": reference_engine or engine}
     counts: dict[str, list[int]] = {"platform": [], "reference": []}
     cpu: dict[str, list[float]] = {"platform": [], "reference": []}
+    steps: dict[str, list] = {"whole": [], "steady": []}
 
     def contender(name: str, runner):
         structured = StructuredReplies(engines[name])
@@ -169,7 +198,10 @@ def compare_loops(engine: Engine, items: Sequence[LoopExample], cfg: LoopConfig,
                 engines[name].reset_prefix_cache()  # every repetition starts cold, as a job does
             before = processed_images(engines[name], clear=True)
             start = time.process_time()
-            results = list(runner(structured, items, cfg))
+            results = runner(structured, items, cfg)
+            if name == "platform":
+                results = engine_steps(engines[name], results, len(items), cfg.max_active, steps)
+            results = list(results)
             cpu[name].append(time.process_time() - start)
             counts[name].append(processed_images(engines[name]) - before)
             return results
@@ -182,7 +214,7 @@ def compare_loops(engine: Engine, items: Sequence[LoopExample], cfg: LoopConfig,
     for result in platform:
         for step in result.trace:
             stages[step.stage] = stages.get(step.stage, 0) + 1
-    return {
+    figures = {
         **throughput_ratio(timings["platform"], timings["reference"], len(items)),
         # CPU seconds of this process: unlike wall time, barely moved by other processes' load.
         "cpu_ratio": round(statistics.median(cpu["reference"]) / statistics.median(cpu["platform"]), 3),
@@ -199,6 +231,16 @@ def compare_loops(engine: Engine, items: Sequence[LoopExample], cfg: LoopConfig,
         "platform_cpu_s": [round(x, 3) for x in cpu["platform"]],
         "reference_cpu_s": [round(x, 3) for x in cpu["reference"]],
     }
+    if steps["whole"]:
+        busy = statistics.median(s["busy_s"] for s in steps["whole"])
+        figures["engine_steps"] = {
+            "whole": steps["whole"][-1], "steady": steps["steady"][-1],
+            "platform_busy_s": [s["busy_s"] for s in steps["whole"]],
+            # The platform's wall time can never drop below the engine's own time in its steps:
+            # however it is scheduled, this loop on this engine stays under this ratio.
+            "ratio_ceiling": round(timings["reference"]["median_s"] / busy, 3),
+        }
+    return figures
 
 
 def vllm_comparison(path: str, n: int, max_tokens: int, reps: int) -> dict[str, Any]:

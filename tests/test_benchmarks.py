@@ -86,6 +86,40 @@ def test_capped_lognormal_mean_matches_sampling():
     assert capped_lognormal_mean(0.4, 0.6, 5.0) == pytest.approx(0.4 * math.exp(0.18), rel=1e-3)
 
 
+def test_engine_steps_splits_the_steady_state_from_the_ramp_down():
+    """Over 6 examples, 4 in flight, steady state ends with the 3rd result (the first to finish
+    after the last admission); vLLM's step totals are summarised for that window and the whole."""
+    from benchmarks.distill import engine_steps, steady_end
+    from selfrevision.engines.vllm_engine import StepStats
+
+    assert [steady_end(n, 4) for n in (1, 4, 6)] == [1, 1, 3]
+
+    class Stepping:
+        max_num_seqs = 4
+        stats = StepStats()
+
+        def step_stats(self):
+            return self.stats
+
+    engine = Stepping()
+
+    def results():  # before each result, 10 steps with 4, 4, 4, 3, 2, 1 requests in vLLM
+        for in_flight in (4, 4, 4, 3, 2, 1):
+            for _ in range(10):
+                engine.stats = engine.stats.after_step(in_flight, 0.01, engine.max_num_seqs)
+            yield in_flight
+
+    into: dict[str, list] = {"whole": [], "steady": []}
+    assert engine_steps(engine, results(), 6, 4, into) == [4, 4, 4, 3, 2, 1]
+    (steady,), (whole,) = into["steady"], into["whole"]
+    assert steady == {"steps": 30, "busy_s": 0.3, "mean_in_flight": 4.0, "mean_seqs": 4.0, "max_num_seqs": 4,
+                      "seqs_share": 1.0, "full_steps_share": 1.0}
+    assert whole["steps"] == 60 and whole["mean_seqs"] == 3.0 and whole["full_steps_share"] == 0.5
+    assert StepStats(steps=1).after_step(9, 0.5, 4) - StepStats(steps=1) == StepStats(1, 0.5, 9, 4, 1)
+    plain = object()  # an engine without step totals (transformers): results pass through untouched
+    assert engine_steps(plain, iter([1, 2]), 2, 2, into) == [1, 2] and len(into["whole"]) == 1
+
+
 def load_gpu_script():
     spec = importlib.util.spec_from_file_location("gpu_bench", REPO / "infra" / "gpu" / "bench.py")
     module = importlib.util.module_from_spec(spec)
@@ -106,8 +140,10 @@ def test_gpu_script_dry_run_on_the_tiny_model(tmp_path, capsys):
     assert bench.main(["--cpu", "--sizes", "tiny", "--batches", "1", "2", "--max-tokens", "3",
                        "--image-side", "112", "--loop-examples", "2", "--loop-max-tokens", "4", "--reps", "1",
                        "--out", str(output)]) == 0
-    (line, *_) = capsys.readouterr().out.splitlines()
-    assert json.loads(line)["size"] == "tiny"  # one line per size as soon as it is measured
+    # One line per size as soon as it is measured (libraries may print their own lines around it,
+    # e.g. DeepSpeed's accelerator notice when this test is the first to import it).
+    (line, *_) = [line for line in capsys.readouterr().out.splitlines() if line.startswith('{"size"')]
+    assert json.loads(line)["size"] == "tiny"
     result = json.loads(output.read_text())["sizes"]["tiny"]
     assert result["dtype"] == "float32" and result["device"] == "cpu"
     for n in (1, 2):

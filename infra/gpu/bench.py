@@ -10,6 +10,7 @@ object with everything. About 3 minutes for 3B on one H100 (the first build writ
 
     python infra/gpu/bench.py                      # Qwen2.5-VL-3B size
     python infra/gpu/bench.py --sizes 3b 7b --out runs/gpu-bench.json
+    python infra/gpu/bench.py --engine vllm        # on vLLM, with its occupancy (sequences per step)
     python infra/gpu/bench.py --cpu --sizes tiny --batches 1 2 --max-tokens 4 --loop-examples 2 \\
         --loop-max-tokens 4 --reps 1               # a CPU dry run of the same code
 """
@@ -34,6 +35,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--loop-examples", type=int, default=gpu.LOOP_EXAMPLES)
     parser.add_argument("--loop-max-tokens", type=int, default=gpu.LOOP_MAX_TOKENS)
     parser.add_argument("--reps", type=int, default=2)
+    parser.add_argument("--engine", choices=("transformers", "vllm"), default="transformers",
+                        help="vllm also measures how full the loop keeps vLLM's batch (occupancy)")
     parser.add_argument("--cpu", action="store_true", help="allow running without a GPU (a dry run)")
     parser.add_argument("--out", help="also write the JSON here")
     args = parser.parse_args(argv)
@@ -50,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     for size in args.sizes:
         result = gpu.measure(size, batches=args.batches, max_tokens=args.max_tokens,
                              image_side=args.image_side, loop_examples=args.loop_examples,
-                             loop_max_tokens=args.loop_max_tokens, reps=args.reps)
+                             loop_max_tokens=args.loop_max_tokens, reps=args.reps, engine=args.engine)
         report["sizes"][size] = result
         print(json.dumps({"size": size, **result}), flush=True)
     report["wall_s"] = round(time.perf_counter() - started, 1)

@@ -46,8 +46,10 @@ import logging
 import os
 import queue
 import threading
+import time
 from collections import defaultdict
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 from selfrevision.config.schema import VLLM_DEVICE_DEFAULTS, ModelConfig
@@ -75,6 +77,42 @@ CPU_SETTINGS = {"device": "cpu", **VLLM_DEVICE_DEFAULTS["cpu"]}
 
 # --------------------------------------------------------------------------- the stepping thread
 
+@dataclass(frozen=True)
+class StepStats:
+    """What the stepping thread has done since the engine started, as running totals.
+
+    Per step it adds the requests vLLM held at the start of the step (``in_flight``: running or
+    waiting in its queue), the sequences vLLM could run of them (``seqs``: at most
+    ``max_num_seqs``) and whether that filled the batch (``full``). ``busy_s`` is the time spent
+    inside vLLM's ``step``: the engine's own time, the floor of any caller's wall time. The
+    difference of two snapshots describes the window between them.
+    """
+
+    steps: int = 0
+    busy_s: float = 0.0
+    in_flight: int = 0
+    seqs: int = 0
+    full: int = 0
+
+    def __sub__(self, earlier: StepStats) -> StepStats:
+        return StepStats(self.steps - earlier.steps, self.busy_s - earlier.busy_s,
+                         self.in_flight - earlier.in_flight, self.seqs - earlier.seqs, self.full - earlier.full)
+
+    def after_step(self, in_flight: int, seconds: float, max_num_seqs: int) -> StepStats:
+        seqs = min(in_flight, max_num_seqs)
+        return StepStats(self.steps + 1, self.busy_s + seconds, self.in_flight + in_flight,
+                         self.seqs + seqs, self.full + (seqs == max_num_seqs))
+
+    def summary(self, max_num_seqs: int) -> dict[str, float]:
+        """Per-step means of the window: requests in vLLM, sequences it could run (and their share
+        of ``max_num_seqs``), and the share of steps with a full batch."""
+        steps = max(self.steps, 1)
+        return {"steps": self.steps, "busy_s": round(self.busy_s, 3),
+                "mean_in_flight": round(self.in_flight / steps, 2), "mean_seqs": round(self.seqs / steps, 2),
+                "max_num_seqs": max_num_seqs, "seqs_share": round(self.seqs / steps / max_num_seqs, 4),
+                "full_steps_share": round(self.full / steps, 4)}
+
+
 class _Stepper:
     """Drives a :class:`vllm.LLM`'s engine from one thread, as ``LLM.generate`` does, but open-ended.
 
@@ -84,8 +122,10 @@ class _Stepper:
     future aborts its request. vLLM's engine is not thread-safe: only this thread touches it.
     """
 
-    def __init__(self, llm, client_errors: tuple[type[Exception], ...]) -> None:
+    def __init__(self, llm, client_errors: tuple[type[Exception], ...], max_num_seqs: int) -> None:
         self.llm = llm
+        self.stats = StepStats()  # replaced, never mutated: other threads read a consistent snapshot
+        self._max_num_seqs = max_num_seqs
         self._client_errors = client_errors
         self._ids = itertools.count()
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -135,6 +175,7 @@ class _Stepper:
                     del self._running[rid]
             if not self._running:
                 continue
+            in_flight, started = len(self._running), time.perf_counter()
             try:
                 outputs = engine.step()
             except Exception as err:  # a broken engine: every caller waiting on it hears so
@@ -142,6 +183,7 @@ class _Stepper:
                     future.set_exception(err)
                 self._running.clear()
                 continue
+            self.stats = self.stats.after_step(in_flight, time.perf_counter() - started, self._max_num_seqs)
             for output in outputs:
                 if output.finished:
                     future = self._running.pop(output.request_id, None)
@@ -215,7 +257,8 @@ class VLLMEngine(Engine):
         except (OSError, ValueError) as err:
             raise EngineError(f"cannot load model {model_config.path!r} into vLLM: {err}") from err
         # What vLLM raises for a bad request, as opposed to a broken engine.
-        self._stepper = _Stepper(self.llm, (VLLMClientError, ValueError, TypeError))
+        self.max_num_seqs = settings.max_num_seqs
+        self._stepper = _Stepper(self.llm, (VLLMClientError, ValueError, TypeError), settings.max_num_seqs)
 
     # ------------------------------------------------------------------ prompts
 
@@ -366,6 +409,12 @@ class VLLMEngine(Engine):
             elif metric.name == "vllm:prompt_tokens_by_source" and metric.labels.get("source") == "local_compute":
                 totals["computed"] += int(metric.value)
         return {key: totals[key] for key in ("prompt_tokens", "computed", "queries", "hits")}
+
+    def step_stats(self) -> StepStats:
+        """The stepping thread's running totals (steps, time inside vLLM, requests per step); the
+        difference of two snapshots, summarised against ``max_num_seqs``, is how busy vLLM was
+        kept in between: the figure the benchmarks report."""
+        return self._stepper.stats
 
     def reset_prefix_cache(self) -> None:
         """Forget every cached prefix (benchmarks use it so repetitions do not feed each other);
