@@ -175,8 +175,8 @@ def engine_steps(engine: Engine, results: Iterator[LoopResult], n: int, max_acti
         if len(out) == steady_end(n, max_active):
             steady = engine.step_stats() - before
     whole = engine.step_stats() - before
-    into["whole"].append(whole.summary(engine.max_num_seqs))
-    into["steady"].append((steady or whole).summary(engine.max_num_seqs))
+    into["whole"].append(whole.summary())
+    into["steady"].append((steady or whole).summary())
     return out
 
 

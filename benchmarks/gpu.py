@@ -13,8 +13,10 @@ Per model size:
   style, see :mod:`benchmarks.distill`) on this model. In bf16, padding noise can flip
   a greedy near-tie, so ``same_outputs`` is informative here, not a requirement.
 - ``occupancy`` (``engine="vllm"`` only): the platform's loop alone over twice ``max_num_seqs``
-  examples, ``max_num_seqs`` in flight, and how full it kept vLLM's running batch: sequences per
-  step in steady state (until the last example is admitted) against ``max_num_seqs``, the target
+  examples, ``max_num_seqs`` in flight, and how full it kept vLLM's running batch: the requests
+  vLLM held per step in steady state (until the last example is admitted), capped at
+  ``max_num_seqs`` (an upper bound of the sequences it ran; see
+  :class:`~selfrevision.engines.vllm_engine.StepStats`), against ``max_num_seqs``, the target
   being :data:`TARGET_SEQS_SHARE`.
 
 The engine is ``transformers`` by default; ``engine="vllm"`` runs the same on vLLM (a GPU build,
@@ -89,9 +91,10 @@ def generation_throughput(engine: Engine, batches: Sequence[int], max_tokens: in
 def occupancy(engine: Engine, max_tokens: int, image_side: int) -> dict[str, Any]:
     """How full the platform's loop keeps vLLM's running batch: ``2 * max_num_seqs`` examples with
     ``max_num_seqs`` in flight, every call structured so every stage runs (as in the loop suite)."""
-    max_active = engine.max_num_seqs
+    max_active = engine.step_stats().max_num_seqs
+    engine.reset_prefix_cache()  # starts cold, as the loop suite's repetitions do
     n = 2 * max_active
-    cfg = workload.loop_config(max_tokens, max_active, max_rounds=1)
+    cfg = workload.loop_config(max_tokens, max_active)
     steps: dict[str, list] = {"whole": [], "steady": []}
     started = time.perf_counter()
     results = workload.engine_steps(engine, run_examples(workload.StructuredReplies(engine),
@@ -126,7 +129,7 @@ def measure(size: str, *, batches: Sequence[int] = BATCHES, max_tokens: int = MA
         if on_gpu:
             torch.cuda.reset_peak_memory_stats()
         generation = generation_throughput(built_engine, batches, max_tokens, image_side, reps)
-        cfg = workload.loop_config(loop_max_tokens, loop_examples, max_rounds=1)
+        cfg = workload.loop_config(loop_max_tokens, loop_examples)
         loop = workload.compare_loops(built_engine, workload.examples(loop_examples, (image_side, image_side)), cfg,
                                       reps)
         result: dict[str, Any] = {
@@ -145,7 +148,7 @@ def measure(size: str, *, batches: Sequence[int] = BATCHES, max_tokens: int = MA
         }
         if engine == "vllm":
             result["occupancy"] = occupancy(built_engine, loop_max_tokens, image_side)
-        if on_gpu:
+        if on_gpu and engine == "transformers":  # vLLM's weights and KV cache live in its engine process
             result["peak_gpu_mem_gib"] = round(torch.cuda.max_memory_allocated() / 2**30, 2)
     result["wall_s"] = round(time.perf_counter() - started, 1)
     return result

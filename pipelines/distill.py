@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
-from collections.abc import Coroutine, Iterable
 from typing import Any
 
 import pandas as pd
@@ -40,6 +39,7 @@ from selfrevision.data.pairs import example_id
 from selfrevision.distill import ExampleScheduler, LoopConfig, LoopExample, LoopResult
 from selfrevision.distill.config import DistillConfig
 from selfrevision.distill.records import PASSTHROUGH, SHARD_SCHEMA, SUMMARY_COLUMNS
+from selfrevision.engines import gather_or_cancel
 from selfrevision.io import ShardWriter
 
 
@@ -124,7 +124,7 @@ class DistillWorker:
         by_id = {row["example_id"]: row for row in rows}
         # Decoding and writing run off the event loop: the other batches' examples keep moving.
         out, examples = await asyncio.to_thread(self._examples, rows)
-        for result in await _all(self.scheduler.run(example) for example in examples):
+        for result in await gather_or_cancel(self.scheduler.run(example) for example in examples):
             out[result.example_id] = result.to_row()
         records = []
         for ident, record in out.items():
@@ -133,22 +133,10 @@ class DistillWorker:
             if str(source["image_path"]).startswith("bytes:"):
                 record["image_bytes"] = source["image_bytes"]
             record.update(model=self.model.name, strategy=self.loop.strategy, node_id=self.node_id)
-            records.append({field.name: record.get(field.name) for field in SHARD_SCHEMA})
+            records.append({name: record.get(name) for name in SHARD_SCHEMA.names})
         await asyncio.to_thread(self.writer.write, pa.Table.from_pylist(records, schema=SHARD_SCHEMA))
         return pd.DataFrame.from_records([{c: r[c] for c in SUMMARY_COLUMNS} for r in records],
                                          columns=SUMMARY_COLUMNS)
-
-
-async def _all(coroutines: Iterable[Coroutine[Any, Any, LoopResult]]) -> list[LoopResult]:
-    """Every coroutine's result; if one raises (a broken engine), the others are cancelled first."""
-    tasks = [asyncio.ensure_future(c) for c in coroutines]
-    try:
-        return await asyncio.gather(*tasks)
-    except BaseException:
-        for task in tasks:
-            task.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
-        raise
 
 
 def build_model_branch(examples, model: ModelConfig, cfg: DistillConfig, shards_dir: str, done: set[str],

@@ -165,13 +165,19 @@ def _track(
         tracker.finish()
 
 
+def record_caches(cfg: EvaluateConfig, *names: str) -> dict[str, RecordCache]:
+    """The suite's model-answer caches by name, under ``cache.dir`` (default: the output folder's
+    ``evaluate-cache``), shared across runs; each a no-op when ``cache.enabled`` is false."""
+    root = cfg.cache.dir or str(Path(cfg.output_dir) / "evaluate-cache")
+    return {name: RecordCache(f"{root}/{name}" if cfg.cache.enabled else None) for name in names}
+
+
 def run_judge_suite(cfg: EvaluateConfig, ctx: RunContext) -> dict[str, Any]:
     images = ImageStore()
     evalsets = {d.name: load_evalset(d, images) for d in dataset_configs(cfg)}
-    cache_root = cfg.cache.dir or str(Path(cfg.output_dir) / "evaluate-cache")
-    judgments = RecordCache(f"{cache_root}/judgments" if cfg.cache.enabled else None)
-    plans = RecordCache(f"{cache_root}/plans" if cfg.cache.enabled else None)
-    resolver = PlanResolver(cfg, plans)
+    caches = record_caches(cfg, "judgments", "plans")
+    judgments = caches["judgments"]
+    resolver = PlanResolver(cfg, caches["plans"])
     cells = build_cells(cfg, evalsets, resolver)
 
     asker = _judge_asker(cfg, judgments, images)
@@ -406,9 +412,7 @@ def run_traces_suite(cfg: EvaluateConfig, ctx: RunContext) -> dict[str, Any]:
                           f"(datasets declares {len(datasets)})")
     images = ImageStore()
     evalset = load_evalset(datasets[0], images)
-    cache_root = cfg.cache.dir or str(Path(cfg.output_dir) / "evaluate-cache")
-    caches = {name: RecordCache(f"{cache_root}/{name}" if cfg.cache.enabled else None)
-              for name in ("plans", "trace_plans", "paths", "trace_ratings")}
+    caches = record_caches(cfg, "plans", "trace_plans", "paths", "trace_ratings")
     methods = study.resolve_methods(cfg, evalset, caches)
     steps = study.build_steps(evalset, methods)
     path_calls = study.predict_paths(suite, steps, images, caches["paths"], out)

@@ -22,7 +22,6 @@ driver (:mod:`pipelines.prepare_job`) writes decisions and pairs from that strea
 
 from __future__ import annotations
 
-import asyncio
 import json
 from collections.abc import Callable
 from typing import Any
@@ -35,7 +34,7 @@ from PIL import Image
 from pipelines.actor_pool import EngineFactory, model_pool
 from selfrevision.config.schema import ModelConfig
 from selfrevision.data.images import ImageError, read_image_bytes
-from selfrevision.engines import Engine, SamplingParams, build_engine
+from selfrevision.engines import Engine, SamplingParams, build_engine, gather_or_cancel
 from selfrevision.engines.asker import Answer, Asker, Query
 from selfrevision.prepare.checks import check_image, model_image_bytes, open_model_image
 from selfrevision.prepare.config import CallConfig, ChecksConfig, FilterConfig, GoalsConfig, PrepareConfig, SourceConfig
@@ -134,7 +133,7 @@ class ModelStage:
 
     async def __call__(self, batch: pa.Table) -> pa.Table:
         rows = batch.to_pylist()
-        await asyncio.gather(*(self.process(row) for row in rows if row["status"] == PENDING))
+        await gather_or_cancel(self.process(row) for row in rows if row["status"] == PENDING)
         return to_table(rows)
 
     async def process(self, row: dict) -> None:

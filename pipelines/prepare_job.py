@@ -31,7 +31,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from pipelines.prepare import EngineFactory, build_dataset
-from selfrevision.io import ShardWriter, deduplicate_shards, iter_shards, list_shards, read_shards, scan_done_ids
+from selfrevision.io import ShardWriter, deduplicate_shards, iter_shards, list_shards, scan_done_ids
 from selfrevision.io.filesystems import resolve_filesystem
 from selfrevision.paths import conf_dir
 from selfrevision.prepare.config import PrepareConfig
@@ -211,7 +211,7 @@ def totals(cfg: PrepareConfig, decisions_dir: str, pairs_dir: str, selected: pa.
             stages[f"{r['stage']}:{r['status']}"] += 1
         add_usage(usage, rows)
     decided = sum(status.values())
-    pairs = read_shards(pairs_dir, columns=["pair_id"]).num_rows
+    pairs = sum(shard.num_rows for shard in iter_shards(pairs_dir, columns=["pair_id"]))
     return {
         "decisions": decided,
         "kept": status[KEPT],

@@ -3,7 +3,6 @@ efficiency suites through ``jobs/benchmark.py``, and the GPU script's CPU dry ru
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import os
@@ -13,6 +12,8 @@ from pathlib import Path
 
 import pytest
 import torch
+
+from tests.support.gpu_script import load_gpu_script
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -95,8 +96,7 @@ def test_engine_steps_splits_the_steady_state_from_the_ramp_down():
     assert [steady_end(n, 4) for n in (1, 4, 6)] == [1, 1, 3]
 
     class Stepping:
-        max_num_seqs = 4
-        stats = StepStats()
+        stats = StepStats(max_num_seqs=4)
 
         def step_stats(self):
             return self.stats
@@ -106,7 +106,7 @@ def test_engine_steps_splits_the_steady_state_from_the_ramp_down():
     def results():  # before each result, 10 steps with 4, 4, 4, 3, 2, 1 requests in vLLM
         for in_flight in (4, 4, 4, 3, 2, 1):
             for _ in range(10):
-                engine.stats = engine.stats.after_step(in_flight, 0.01, engine.max_num_seqs)
+                engine.stats = engine.stats.after_step(in_flight, 0.01)
             yield in_flight
 
     into: dict[str, list] = {"whole": [], "steady": []}
@@ -115,16 +115,9 @@ def test_engine_steps_splits_the_steady_state_from_the_ramp_down():
     assert steady == {"steps": 30, "busy_s": 0.3, "mean_in_flight": 4.0, "mean_seqs": 4.0, "max_num_seqs": 4,
                       "seqs_share": 1.0, "full_steps_share": 1.0}
     assert whole["steps"] == 60 and whole["mean_seqs"] == 3.0 and whole["full_steps_share"] == 0.5
-    assert StepStats(steps=1).after_step(9, 0.5, 4) - StepStats(steps=1) == StepStats(1, 0.5, 9, 4, 1)
+    assert StepStats(4, steps=1).after_step(9, 0.5) - StepStats(4, steps=1) == StepStats(4, 1, 0.5, 9, 4, 1)
     plain = object()  # an engine without step totals (transformers): results pass through untouched
     assert engine_steps(plain, iter([1, 2]), 2, 2, into) == [1, 2] and len(into["whole"]) == 1
-
-
-def load_gpu_script():
-    spec = importlib.util.spec_from_file_location("gpu_bench", REPO / "infra" / "gpu" / "bench.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.mark.slow

@@ -40,8 +40,14 @@ def test_model_and_engine_shorthands(tmp_path):
     assert cfg.models[0].engine == "openai" and cfg.models[0].name == "sft-3b"
 
 
+class OneModel(StrictModel):
+    model: ModelConfig | None = None
+
+
 class OneModelJob(JobConfig):
     planner: ModelConfig = Field(default_factory=lambda: ModelConfig(path="gpt-4o", engine="openai"))
+    coder: ModelConfig | None = None
+    sources: dict[str, OneModel] = Field(default_factory=dict)
 
 
 def test_a_string_for_a_model_sets_its_path_and_keeps_its_other_settings(tmp_path):
@@ -58,6 +64,10 @@ def test_a_string_for_a_model_sets_its_path_and_keeps_its_other_settings(tmp_pat
     # a mapping replaces the model, and a string for a field that holds no model is just a string
     assert load_config(OneModelJob, path, ["planner={path: c/d}"]).planner.engine == "transformers"
     assert load_config(OneModelJob, path, ["input=planner"]).input == "planner"
+    # the schema, not the value already there, says what holds a model: a model left null, and one
+    # inside a new mapping entry, take a string as their path too
+    assert load_config(OneModelJob, path, ["coder=gpt-4o"]).coder.path == "gpt-4o"
+    assert load_config(OneModelJob, path, ["sources.s.model=a/b"]).sources["s"].model.name == "b"
 
 
 def test_unknown_key_names_key_and_valid_ones(tmp_path):

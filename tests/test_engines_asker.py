@@ -145,6 +145,33 @@ def test_answers_are_stored_as_they_come_so_a_crash_loses_little(tmp_path):
     assert len(RecordCache(str(tmp_path / "c"))) == 5  # and the rest of what was answered on the way out
 
 
+@pytest.mark.timeout(30)
+def test_a_failing_query_stops_the_other_workers_before_the_error_reaches_the_caller():
+    """Awaited on a loop that goes on (a job's), one broken call ends the ask: the other workers
+    are cancelled, not left asking (and paying) for answers that nobody stores."""
+
+    class Broken(DelayedScriptedEngine):
+        broke = False
+
+        async def generate_async(self, request):
+            if len(self.calls) == 2 and not self.broke:  # once: the calls after it would succeed
+                self.broke = True
+                raise RuntimeError("engine broke")
+            return await super().generate_async(request)
+
+    engine = Broken(lambda call: '{"a": 1, "b": 1}', delay=lambda call: 0.01)
+    asker = Asker(engine, SamplingParams(), concurrency=4)
+
+    async def caller() -> int:
+        with pytest.raises(RuntimeError, match="engine broke"):
+            await asker.ask_async([Query(f"k{i}", f"q{i}") for i in range(40)], fields)
+        asked = len(engine.calls)
+        await asyncio.sleep(0.2)  # the loop runs on: a worker left behind would keep calling
+        return len(engine.calls) - asked
+
+    assert asyncio.run(caller()) == 0 and len(engine.calls) <= 4
+
+
 def test_messages_carry_the_image_first_or_last_and_the_system_turn():
     image = Image.new("RGB", (8, 8), (200, 0, 0))
     engine = ScriptedEngine(lambda call: "ok")

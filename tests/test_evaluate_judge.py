@@ -310,6 +310,9 @@ def test_the_judge_is_a_model_config_with_the_old_defaults_and_cache_identity():
     assert judge.judge_id == "gpt-4o"
     assert JudgeConfig(model={"path": "Qwen/Qwen2.5-VL-3B-Instruct"}).judge_id == "Qwen/Qwen2.5-VL-3B-Instruct"
     assert JudgeConfig(model={"path": "/ckpt/judge"}, name="judge-v2").judge_id == "judge-v2"
+    # one identity: a name on the model would be a second one that the cache never reads
+    with pytest.raises(ValueError, match="set judge.name instead"):
+        JudgeConfig(model={"path": "/ckpt/judge", "name": "judge-v2"})
 
 
 def test_a_judge_temperature_left_to_the_api_needs_the_openai_engine():

@@ -134,7 +134,10 @@ def test_ask_retries_only_failed_replies_each_image_on_its_own_with_fresh_sampli
     calls = {key: [c for c in engine.calls if c.image_keys == [key]] for key in script}
     first, retry = calls["img0"]
     assert first.sampling.temperature == 0.0 and retry.sampling.temperature == 0.9
-    assert first.sampling.seed != retry.sampling.seed
+    # The greedy first attempt carries no seed; each sampled retry its own.
+    assert first.sampling.seed is None and retry.sampling.seed is not None
+    retries = [c.sampling.seed for c in calls["img2"][1:]]
+    assert len(retries) == 2 and None not in retries and len(set(retries)) == 2
     assert outcomes[2].prompt_tokens == 3 * len(engine.calls[0].prompt.split())
     assert outcomes[2].reply == "nope again"
 

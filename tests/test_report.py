@@ -215,13 +215,17 @@ def test_the_browser_checks_can_fail(tmp_path, browser):
 def test_the_reports_read_columns_the_jobs_write():
     """A report reads the columns it names that a shard has (older runs lack some), so a column
     renamed in a job's schema would vanish from its report silently; this keeps the names in step."""
-    from selfrevision.evaluate.records import JUDGMENT_COLUMNS
-    from selfrevision.report import distill, evaluate, prepare
+    from selfrevision.distill.records import shard_columns
+    from selfrevision.evaluate.records import judgment_columns
+    from selfrevision.report import prepare
 
-    assert set(distill.COLUMNS) <= set(SHARD_SCHEMA.names)
     assert set(prepare.DECISION_COLUMNS) <= set(DECISION_SCHEMA.names)
     assert set(prepare.REQUEST_COLUMNS) <= set(PAIR_SCHEMA.names)
-    assert set(evaluate.JUDGMENT_COLUMNS) <= set(JUDGMENT_COLUMNS)
+    # The distill and evaluate reports name their columns through these, which refuse a name the
+    # job's schema lacks when the report module is imported.
+    for columns in (shard_columns, judgment_columns):
+        with pytest.raises(KeyError):
+            columns("no_such_column")
 
 
 # --- distill ---------------------------------------------------------------------------------

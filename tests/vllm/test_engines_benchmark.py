@@ -38,12 +38,12 @@ def test_distill_suite_on_vllm_gives_the_reference_plans(tiny_qwen_path):
     assert report["ratio"] > 0 and len(report["platform_s"]) == len(report["reference_s"]) == 1
     # vLLM keeps no image cache of ours; the reference style re-processes the image for every call.
     assert report["images_processed_per_run"] == {"platform": 0, "reference": report["calls"]}
-    # How busy the platform kept vLLM: both examples in it at nearly every step, and the time
-    # inside vLLM's steps bounds the ratio any scheduling of this loop could reach.
+    # How busy the platform kept vLLM: both examples in it at nearly every step; the ceiling is the
+    # reference's time over the time the run spent inside vLLM's steps.
     steps = report["engine_steps"]
     assert steps["whole"]["steps"] >= 7 and 1 < steps["whole"]["mean_in_flight"] <= 2
     assert 0 < steps["platform_busy_s"][0] <= report["platform_s"][0]
-    assert report["ratio"] <= steps["ratio_ceiling"]
+    assert steps["ratio_ceiling"] == round(report["reference_s"][0] / steps["platform_busy_s"][0], 3)
 
 
 @pytest.mark.slow
@@ -51,14 +51,11 @@ def test_distill_suite_on_vllm_gives_the_reference_plans(tiny_qwen_path):
 def test_gpu_script_on_vllm_reports_how_full_the_loop_keeps_the_batch(tmp_path):
     """The GPU script's vLLM run, dried on CPU: the loop over twice ``max_num_seqs`` examples keeps
     vLLM's running batch near full until the last example is admitted."""
-    import importlib.util
     import json
-    from pathlib import Path
 
-    script = Path(__file__).resolve().parents[2] / "infra" / "gpu" / "bench.py"
-    spec = importlib.util.spec_from_file_location("gpu_bench", script)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    from tests.support.gpu_script import load_gpu_script
+
+    bench = load_gpu_script()
     output = tmp_path / "gpu.json"
     assert bench.main(["--cpu", "--engine", "vllm", "--sizes", "tiny", "--batches", "1", "--max-tokens", "3",
                        "--image-side", "112", "--loop-examples", "2", "--loop-max-tokens", "4", "--reps", "1",
@@ -72,4 +69,3 @@ def test_gpu_script_on_vllm_reports_how_full_the_loop_keeps_the_batch(tmp_path):
     assert 0 < steady["steps"] < whole["steps"]
     # Each example always has a call in vLLM but between two of its calls: far above half full.
     assert steady["seqs_share"] > 0.6 and steady["seqs_share"] >= whole["seqs_share"]
-    assert occupancy["meets_target"] == (steady["seqs_share"] >= occupancy["target_seqs_share"])

@@ -10,6 +10,8 @@ readable sentence instead of a traceback.
 
 from __future__ import annotations
 
+import types
+import typing
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -43,7 +45,7 @@ def parse_overrides(args: list[str]) -> tuple[str | None, list[tuple[str, Any]]]
     return config_file, pairs
 
 
-def _apply(cfg, key: str, value: Any) -> None:
+def _apply(cfg, key: str, value: Any, schema: type[BaseModel]) -> None:
     parts = key.split(".")
     node = cfg
     for i, part in enumerate(parts[:-1]):
@@ -60,18 +62,33 @@ def _apply(cfg, key: str, value: Any) -> None:
         if not last.isdigit() or int(last) >= len(node):
             raise ConfigError(f"bad key {key!r}: {'.'.join(parts[:-1])} has no item {last!r}")
         node[int(last)] = value
-    elif isinstance(value, str) and _is_model(node.get(last)):
+    elif isinstance(value, str) and _annotation_at(schema, parts) is ModelConfig:
         # The path shorthand: the model's name follows the new path, as it does for ``models``' ``model=``.
-        node[last].path = value
-        node[last].name = None
+        if OmegaConf.is_dict(node.get(last)):
+            node[last].path = value
+            node[last].name = None
+        else:  # a model the YAML and the defaults leave null, or a new entry of a mapping
+            node[last] = {"path": value}
     else:
         node[last] = value
 
 
-def _is_model(node: Any) -> bool:
-    """``node`` holds a :class:`ModelConfig`: the schema's defaults, merged under the YAML, give
-    every model its ``path``."""
-    return OmegaConf.is_dict(node) and "path" in node and set(node.keys()) <= set(ModelConfig.model_fields)
+def _annotation_at(schema: type[BaseModel], loc: typing.Sequence[str | int]) -> Any:
+    """The type the schema declares at ``loc`` (field names, mapping keys, list indices), with
+    ``X | None`` read as ``X``; ``None`` where the schema says nothing more precise."""
+    ann: Any = schema
+    for part in loc:
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            field = ann.model_fields.get(str(part))
+            ann = field.annotation if field is not None else None
+        elif typing.get_origin(ann) in (dict, list):
+            ann = typing.get_args(ann)[-1]
+        else:
+            return None
+        if typing.get_origin(ann) in (typing.Union, types.UnionType):
+            options = [a for a in typing.get_args(ann) if a is not type(None)]
+            ann = options[0] if len(options) == 1 else None
+    return ann
 
 
 def _describe(error: dict, schema: type[BaseModel]) -> str:
@@ -87,20 +104,8 @@ def _describe(error: dict, schema: type[BaseModel]) -> str:
 
 
 def _valid_keys(schema: type[BaseModel], loc: tuple) -> list[str]:
-    model: Any = schema
-    for part in loc:
-        if isinstance(part, int):
-            continue
-        field = model.model_fields.get(part) if isinstance(model, type) else None
-        if field is None:
-            return []
-        ann = field.annotation
-        args = getattr(ann, "__args__", ()) or ()
-        candidates = [ann, *args]
-        model = next((c for c in candidates if isinstance(c, type) and issubclass(c, BaseModel)), None)
-        if model is None:
-            return []
-    return sorted(model.model_fields)
+    model = _annotation_at(schema, loc)
+    return sorted(model.model_fields) if isinstance(model, type) and issubclass(model, BaseModel) else []
 
 
 def _defaults(schema: type[BaseModel]) -> dict:
@@ -129,7 +134,7 @@ def load_config(schema: type[T], defaults: str | Path | None, args: list[str] | 
     # not spell out (``models.0.batch_size=4`` with no ``models:`` in the file).
     base = OmegaConf.merge(OmegaConf.create(_defaults(schema)), base)
     for key, value in pairs:
-        _apply(base, key, value)
+        _apply(base, key, value, schema)
     data = OmegaConf.to_container(base, resolve=True) or {}
     try:
         return schema.model_validate(data)

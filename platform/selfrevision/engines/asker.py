@@ -43,7 +43,15 @@ from typing import Any, Protocol
 
 from PIL import Image
 
-from selfrevision.engines.base import ChatRequest, Engine, SamplingParams, derive_seed, image_part, user_message
+from selfrevision.engines.base import (
+    ChatRequest,
+    Engine,
+    SamplingParams,
+    derive_seed,
+    gather_or_cancel,
+    image_part,
+    user_message,
+)
 from selfrevision.prompts import ParseResult
 
 log = logging.getLogger(__name__)
@@ -213,8 +221,8 @@ class Asker:
                         self._flush(fresh)
                         log.info("asked %d/%d new queries", done, len(todo))
 
-        try:
-            await asyncio.gather(*(worker() for _ in range(min(self.concurrency, len(todo)))))
+        try:  # if one worker raises, the others stop before the final flush: none asks on unseen
+            await gather_or_cancel(worker() for _ in range(min(self.concurrency, len(todo))))
         finally:
             self._flush(fresh)
         return answers

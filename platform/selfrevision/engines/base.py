@@ -25,9 +25,9 @@ import hashlib
 import math
 import threading
 from abc import ABC, abstractmethod
-from collections.abc import Coroutine, Sequence
+from collections.abc import Awaitable, Coroutine, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from PIL import Image
 
@@ -140,6 +140,23 @@ def images_in(messages: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 def texts_in(messages: Sequence[dict[str, Any]]) -> list[str]:
     """The texts of a conversation's text parts, in order (a plain-string content is not a part)."""
     return [p["text"] for p in _parts(messages, "text")]
+
+
+T = TypeVar("T")
+
+
+async def gather_or_cancel(awaitables: Iterable[Awaitable[T]]) -> list[T]:
+    """Every result in order, as ``asyncio.gather``; but when one raises (a broken engine), the
+    others are cancelled and awaited before the error propagates, so none keeps calling a model
+    (and paying for it) behind a failure that has already ended its caller's work."""
+    tasks = [asyncio.ensure_future(a) for a in awaitables]
+    try:
+        return list(await asyncio.gather(*tasks))
+    except BaseException:
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        raise
 
 
 class EngineLoop:

@@ -82,12 +82,14 @@ class StepStats:
     """What the stepping thread has done since the engine started, as running totals.
 
     Per step it adds the requests vLLM held at the start of the step (``in_flight``: running or
-    waiting in its queue), the sequences vLLM could run of them (``seqs``: at most
-    ``max_num_seqs``) and whether that filled the batch (``full``). ``busy_s`` is the time spent
-    inside vLLM's ``step``: the engine's own time, the floor of any caller's wall time. The
-    difference of two snapshots describes the window between them.
+    waiting in its queue), how many of them its batch could hold (``seqs``: at most
+    ``max_num_seqs``; an upper bound of what vLLM ran, which token budgets or KV-cache room can
+    cut further) and whether that filled the batch (``full``). ``busy_s`` is the time ``step``
+    took to return: the engine's own time, the floor of the caller's wall time. The difference
+    of two snapshots describes the window between them.
     """
 
+    max_num_seqs: int
     steps: int = 0
     busy_s: float = 0.0
     in_flight: int = 0
@@ -95,21 +97,21 @@ class StepStats:
     full: int = 0
 
     def __sub__(self, earlier: StepStats) -> StepStats:
-        return StepStats(self.steps - earlier.steps, self.busy_s - earlier.busy_s,
+        return StepStats(self.max_num_seqs, self.steps - earlier.steps, self.busy_s - earlier.busy_s,
                          self.in_flight - earlier.in_flight, self.seqs - earlier.seqs, self.full - earlier.full)
 
-    def after_step(self, in_flight: int, seconds: float, max_num_seqs: int) -> StepStats:
-        seqs = min(in_flight, max_num_seqs)
-        return StepStats(self.steps + 1, self.busy_s + seconds, self.in_flight + in_flight,
-                         self.seqs + seqs, self.full + (seqs == max_num_seqs))
+    def after_step(self, in_flight: int, seconds: float) -> StepStats:
+        seqs = min(in_flight, self.max_num_seqs)
+        return StepStats(self.max_num_seqs, self.steps + 1, self.busy_s + seconds, self.in_flight + in_flight,
+                         self.seqs + seqs, self.full + (seqs == self.max_num_seqs))
 
-    def summary(self, max_num_seqs: int) -> dict[str, float]:
-        """Per-step means of the window: requests in vLLM, sequences it could run (and their share
-        of ``max_num_seqs``), and the share of steps with a full batch."""
+    def summary(self) -> dict[str, float]:
+        """Per-step means of the window: requests in vLLM, those its batch could hold (and their
+        share of ``max_num_seqs``), and the share of steps with a full batch."""
         steps = max(self.steps, 1)
         return {"steps": self.steps, "busy_s": round(self.busy_s, 3),
                 "mean_in_flight": round(self.in_flight / steps, 2), "mean_seqs": round(self.seqs / steps, 2),
-                "max_num_seqs": max_num_seqs, "seqs_share": round(self.seqs / steps / max_num_seqs, 4),
+                "max_num_seqs": self.max_num_seqs, "seqs_share": round(self.seqs / steps / self.max_num_seqs, 4),
                 "full_steps_share": round(self.full / steps, 4)}
 
 
@@ -124,8 +126,7 @@ class _Stepper:
 
     def __init__(self, llm, client_errors: tuple[type[Exception], ...], max_num_seqs: int) -> None:
         self.llm = llm
-        self.stats = StepStats()  # replaced, never mutated: other threads read a consistent snapshot
-        self._max_num_seqs = max_num_seqs
+        self.stats = StepStats(max_num_seqs)  # replaced, never mutated: readers get a consistent snapshot
         self._client_errors = client_errors
         self._ids = itertools.count()
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -183,7 +184,7 @@ class _Stepper:
                     future.set_exception(err)
                 self._running.clear()
                 continue
-            self.stats = self.stats.after_step(in_flight, time.perf_counter() - started, self._max_num_seqs)
+            self.stats = self.stats.after_step(in_flight, time.perf_counter() - started)
             for output in outputs:
                 if output.finished:
                     future = self._running.pop(output.request_id, None)
@@ -257,7 +258,6 @@ class VLLMEngine(Engine):
         except (OSError, ValueError) as err:
             raise EngineError(f"cannot load model {model_config.path!r} into vLLM: {err}") from err
         # What vLLM raises for a bad request, as opposed to a broken engine.
-        self.max_num_seqs = settings.max_num_seqs
         self._stepper = _Stepper(self.llm, (VLLMClientError, ValueError, TypeError), settings.max_num_seqs)
 
     # ------------------------------------------------------------------ prompts
@@ -412,8 +412,8 @@ class VLLMEngine(Engine):
 
     def step_stats(self) -> StepStats:
         """The stepping thread's running totals (steps, time inside vLLM, requests per step); the
-        difference of two snapshots, summarised against ``max_num_seqs``, is how busy vLLM was
-        kept in between: the figure the benchmarks report."""
+        difference of two snapshots, summarised, is how busy vLLM was kept in between: the figure
+        the benchmarks report."""
         return self._stepper.stats
 
     def reset_prefix_cache(self) -> None:

@@ -57,6 +57,16 @@ class JudgeConfig(StrictModel):
     # Independent samples of a stochastic judge (agreement studies): part of the cache key.
     replicate: int = Field(0, ge=0)
 
+    @model_validator(mode="before")
+    @classmethod
+    def _one_name(cls, data: Any) -> Any:
+        """A judge has one identity: a ``model.name`` would be a second one, silently ignored."""
+        model = data.get("model") if isinstance(data, dict) else None
+        if isinstance(model, dict) and model.get("name"):
+            raise ValueError("model.name: the judge's identity (its cache key and rater name) is judge.name "
+                             "(default: judge.model.path); set judge.name instead")
+        return data
+
     @model_validator(mode="after")
     def _check(self) -> JudgeConfig:
         if self.temperature is None and self.model.engine != "openai":

@@ -491,6 +491,9 @@ def build_tiny_model(family: str, out_dir: str | os.PathLike, size: str = "tiny"
         pad_token_id=tokenizer.pad_token_id, do_sample=False,
     )
     model.save_pretrained(out)
+    if device == "cuda":  # hand the GPU memory back: an engine loading the checkpoint next (vLLM) counts it as taken
+        del model
+        torch.cuda.empty_cache()
     to_hub_layout(out)  # weight names as in the published checkpoints, which vLLM's loaders expect
     spec.processor(size, tokenizer).save_pretrained(out)
     build_info = {"family": family, "size": size, "seed": seed, "builder_version": BUILDER_VERSION}
