@@ -45,6 +45,9 @@ from selfrevision.evaluate.cells import Cell, PlanResolver, build_cells, dataset
 from selfrevision.evaluate.config import EmbodiedSuiteConfig, EvaluateConfig
 from selfrevision.evaluate.judge import CRITERIA, PairTask, PairVerdict, PairwiseJudge, RubricJudge, RubricTask
 from selfrevision.evaluate.records import (
+    AGREEMENT_CSV,
+    AGREEMENT_JSON,
+    AGREEMENT_MD,
     JUDGMENT_COLUMNS,
     JUDGMENTS_FILE,
     RATING_COLUMNS,
@@ -69,8 +72,8 @@ def _judge_asker(cfg: EvaluateConfig, cache: RecordCache, images: ImageStore) ->
     judge = cfg.judge
     # A judge at the API's default temperature (null) samples: it gets a seed like any sampled one,
     # derived from the replicate (an independent sample per replicate).
-    return Asker(
-        lambda: build_engine(judge.model),
+    return Asker.for_model(
+        judge.model,
         SamplingParams(temperature=judge.temperature, max_tokens=judge.max_tokens),
         retries=judge.parse_retries,
         retry_temperature=max(judge.retry_temperature, judge.temperature or 0.0),
@@ -79,8 +82,6 @@ def _judge_asker(cfg: EvaluateConfig, cache: RecordCache, images: ImageStore) ->
         cache=cache,
         load_image=images.load,
         image_last=judge.image_position == "last",
-        concurrency=judge.model.batch_size,
-        flush_every=judge.model.batch_size,
     )
 
 
@@ -287,20 +288,20 @@ def run_agreement_suite(cfg: EvaluateConfig, ctx: RunContext) -> dict[str, Any]:
             "agreement needs at least two raters: set agreement.human=[...] and/or agreement.model=[...]"
         )
     report = agreement_report(raters, spec.categories)
-    write_json_atomic(ctx.path("agreement.json"), report)
+    write_json_atomic(ctx.path(AGREEMENT_JSON), report)
     rows = [
         {"criterion": c, "pair_type": t, **v}
         for c, values in report["criteria"].items()
         for t, v in values["pair_types"].items()
     ]
     frame = pd.DataFrame(rows)
-    write_text_atomic(ctx.path("agreement.csv"), frame.to_csv(index=False))
-    write_text_atomic(ctx.path("agreement.md"), markdown_agreement(report))
+    write_text_atomic(ctx.path(AGREEMENT_CSV), frame.to_csv(index=False))
+    write_text_atomic(ctx.path(AGREEMENT_MD), markdown_agreement(report))
     _track(cfg, ctx, {"agreement": frame}, {"raters": len(raters)})
     return {
         "suite": "agreement",
         "raters": len(raters),
-        "outputs": ["agreement.json", "agreement.csv", "agreement.md"],
+        "outputs": [AGREEMENT_JSON, AGREEMENT_CSV, AGREEMENT_MD],
     }
 
 
@@ -391,8 +392,8 @@ def _traces_from_ratings(cfg: EvaluateConfig, ctx: RunContext) -> dict[str, Any]
                                "success_rate": study.success_rates(table)}
     if raters:
         report = study.agreement(human, raters)
-        write_json_atomic(out / "agreement.json", report)
-        outputs.append("agreement.json")
+        write_json_atomic(out / AGREEMENT_JSON, report)
+        outputs.append(AGREEMENT_JSON)
         summary["agreement"] = report
     summary["outputs"] = outputs
     _track(cfg, ctx, {"trace_table": table}, {f"success_rate/{k}": v for k, v in summary["success_rate"].items()})

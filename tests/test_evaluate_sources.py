@@ -10,8 +10,8 @@ import pytest
 from PIL import Image
 
 from selfrevision.config import ModelConfig
+from selfrevision.engines import asker
 from selfrevision.errors import ConfigError
-from selfrevision.evaluate import sources
 from selfrevision.evaluate.cache import RecordCache
 from selfrevision.evaluate.config import CheckpointSource, DatasetConfig, DistillSource
 from selfrevision.evaluate.sources import ImageStore, distill_plans, generated_plans, load_evalset
@@ -125,19 +125,19 @@ def test_checkpoint_plans_follow_the_prompt_format_it_was_trained_with(
     checkpoint.mkdir()
     (checkpoint / "selfrevision.json").write_text(json.dumps(meta))
     engine = ScriptedEngine(lambda call: "1. Walk over\n2. Tidy the desk")
-    monkeypatch.setattr(sources, "build_engine", lambda model: engine)
+    monkeypatch.setattr(asker, "build_engine", lambda model: engine)
     source = CheckpointSource(model=ModelConfig(path=str(checkpoint)))
-    plans = generated_plans(source, "sft", evalset, RecordCache(str(tmp_path / "cache")), batch_size=4)
+    plans = generated_plans(source, "sft", evalset, RecordCache(str(tmp_path / "cache")))
     [call] = engine.calls
     assert call.prompt.startswith(expected_text) and call.sampling.greedy and len(call.image_keys) == 1
     roles = [m["role"] for m in call.messages]
     assert roles == (["system", "user"] if meta["system_prompt"] else ["user"])
     assert list(plans.plans.values()) == ["1. Walk over\n2. Tidy the desk"]
     # cached: asking again costs nothing; a retrained checkpoint (new metadata) asks again
-    generated_plans(source, "sft", evalset, RecordCache(str(tmp_path / "cache")), batch_size=4)
+    generated_plans(source, "sft", evalset, RecordCache(str(tmp_path / "cache")))
     assert len(engine.calls) == 1
     (checkpoint / "selfrevision.json").write_text(json.dumps({**meta, "global_step": 200}))
-    generated_plans(source, "sft", evalset, RecordCache(str(tmp_path / "cache")), batch_size=4)
+    generated_plans(source, "sft", evalset, RecordCache(str(tmp_path / "cache")))
     assert len(engine.calls) == 2
 
 
@@ -147,7 +147,7 @@ def test_a_checkpoint_without_its_prompt_metadata_is_a_config_error(tmp_path, sc
     evalset = load_evalset(DatasetConfig(name="d", input=str(run)), ImageStore())
     source = CheckpointSource(model=ModelConfig(path=str(tmp_path / "no-meta")))
     with pytest.raises(ConfigError, match="selfrevision.json"):
-        generated_plans(source, "sft", evalset, RecordCache(None), batch_size=4)
+        generated_plans(source, "sft", evalset, RecordCache(None))
 
 
 def test_extra_calls_are_the_calls_beyond_the_base_plan_read_from_the_trace(tmp_path, scenes):

@@ -85,7 +85,7 @@ def assert_loads_and_generates(summary: dict) -> None:
     """The exported checkpoint is a plain Hugging Face folder that loads in the engine and generates."""
     assert summary["best_dev_loss"] is not None and summary["tokens_per_s"] > 0 and summary["workers"] == 2
     best = summary["best_checkpoint"]
-    metadata = read_metadata(best)
+    metadata, _ = read_metadata(best)
     assert metadata["prompt_format"] == "bare_request" and metadata["prompt_id"] is None
     assert not any(Path(best).glob("global_step*")) and not (Path(best) / "optimizer.pt").exists()
 

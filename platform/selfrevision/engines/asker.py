@@ -43,6 +43,7 @@ from typing import Any, Protocol
 
 from PIL import Image
 
+from selfrevision.config.schema import ModelConfig
 from selfrevision.engines.base import (
     ChatRequest,
     Engine,
@@ -52,6 +53,7 @@ from selfrevision.engines.base import (
     image_part,
     user_message,
 )
+from selfrevision.engines.registry import build_engine
 from selfrevision.prompts import ParseResult
 
 log = logging.getLogger(__name__)
@@ -171,6 +173,13 @@ class Asker:
         self.flush_every = flush_every
         self.calls = 0
         self._images: OrderedDict[str, Image.Image] = OrderedDict()
+
+    @classmethod
+    def for_model(cls, model: ModelConfig, sampling: SamplingParams, **options: Any) -> Asker:
+        """An asker for a configured model: its engine built on the first uncached query, and as
+        many queries in flight (and answers per cache flush) as the model's ``batch_size``."""
+        defaults = {"concurrency": model.batch_size, "flush_every": model.batch_size}
+        return cls(lambda: build_engine(model), sampling, **(defaults | options))
 
     @property
     def engine(self) -> Engine:

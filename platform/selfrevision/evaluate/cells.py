@@ -98,7 +98,7 @@ class PlanResolver:
             if isinstance(source, DistillSource):
                 plans = distill_plans(source, evalset)
             else:
-                plans = generated_plans(source, ref, evalset, self.cache, source.model.batch_size)
+                plans = generated_plans(source, ref, evalset, self.cache)
             self.resolved[(ref, evalset.name)] = plans
         return self.resolved[(ref, evalset.name)]
 

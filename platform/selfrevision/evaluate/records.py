@@ -4,8 +4,9 @@
 :class:`ComparisonResult` / :class:`AbsoluteResult` entry per table cell), ``results.csv``,
 ``table1.md``, ``imp.png``, ``absolute.csv`` / ``absolute.md`` (rubric scores),
 ``judgments.parquet`` (one row per judged pair, :data:`JUDGMENT_COLUMNS`) and ``ratings.csv`` (the
-same verdicts as a rater file, :data:`RATING_COLUMNS`, which the agreement suite reads back). The
-run report and the agreement suite take these names from here.
+same verdicts as a rater file, :data:`RATING_COLUMNS`, which the agreement suite reads back). An
+agreement run writes ``agreement.json`` / ``.csv`` / ``.md``. The suites, the run report and the
+agreement suite take these names from here.
 """
 
 from __future__ import annotations
@@ -24,6 +25,9 @@ ABSOLUTE_CSV = "absolute.csv"
 ABSOLUTE_MD = "absolute.md"
 JUDGMENTS_FILE = "judgments.parquet"
 RATINGS_FILE = "ratings.csv"
+AGREEMENT_JSON = "agreement.json"
+AGREEMENT_CSV = "agreement.csv"
+AGREEMENT_MD = "agreement.md"
 
 # One row per judged pair: the cell, the example, both plans, each criterion's outcome, the orders' replies.
 JUDGMENT_COLUMNS = [

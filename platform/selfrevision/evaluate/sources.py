@@ -35,7 +35,6 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
-import pyarrow.fs as pafs
 from PIL import Image
 
 from selfrevision.config.schema import ModelConfig
@@ -44,7 +43,7 @@ from selfrevision.data.inputs import read_pairs_frame
 from selfrevision.data.pairs import example_id
 from selfrevision.distill.records import shard_columns
 from selfrevision.distill.results import count_extra_calls
-from selfrevision.engines import SamplingParams, build_engine
+from selfrevision.engines import SamplingParams
 from selfrevision.engines.asker import Asker, Query
 from selfrevision.errors import ConfigError
 from selfrevision.evaluate.cache import RecordCache, cache_key
@@ -57,7 +56,7 @@ from selfrevision.evaluate.config import (
 )
 from selfrevision.io import list_shards, read_shards
 from selfrevision.prompts import ParseResult, get_prompt, parse_plan, system_prompt_text
-from selfrevision.train.records import METADATA_FILE, PROMPT_FORMATS
+from selfrevision.train.records import METADATA_FILE, PROMPT_FORMATS, read_metadata
 
 log = logging.getLogger(__name__)
 
@@ -301,16 +300,8 @@ def distill_plans(source: DistillSource, evalset: EvalSet) -> PlanSet | None:
 
 
 def _read_checkpoint_meta(path: str) -> tuple[dict[str, Any], str]:
-    meta_path = f"{path.rstrip('/')}/{METADATA_FILE}"
     try:
-        if "://" in meta_path:
-            fs, inner = pafs.FileSystem.from_uri(meta_path)
-            with fs.open_input_stream(inner) as handle:
-                text = handle.read().decode()
-            stamp = str(fs.get_file_info(inner).mtime_ns)
-        else:
-            text, stamp = Path(meta_path).read_text(), str(Path(meta_path).stat().st_mtime_ns)
-        meta = json.loads(text)
+        meta, stamp = read_metadata(path)
     except (OSError, ValueError) as exc:
         raise ConfigError(f"checkpoint {path!r}: cannot read {METADATA_FILE} ({exc})") from None
     if meta.get("prompt_format") not in PROMPT_FORMATS:
@@ -338,10 +329,9 @@ def generated_plans(
     name: str,
     evalset: EvalSet,
     cache: RecordCache,
-    batch_size: int,
 ) -> PlanSet:
-    """Plans written by the source's model for every example of ``evalset`` (cached; at most
-    ``batch_size`` examples asked at once)."""
+    """Plans written by the source's model for every example of ``evalset`` (cached; at most the
+    model's ``batch_size`` examples asked at once)."""
     model = source.model
     if isinstance(source, CheckpointSource):
         meta, stamp = _read_checkpoint_meta(model.path)
@@ -368,8 +358,7 @@ def generated_plans(
             **identity,
         )
         queries[example.key] = Query(key, text, example.image_id, system_prompt=system_prompt)
-    asker = Asker(lambda: build_engine(model), sampling, cache=cache, load_image=evalset.images.load,
-                  concurrency=batch_size, flush_every=batch_size)
+    asker = Asker.for_model(model, sampling, cache=cache, load_image=evalset.images.load)
     try:
         answers = asker.ask(list(queries.values()), _plan_reply)
     finally:

@@ -215,16 +215,14 @@ def _yes_no(text: str) -> ParseResult:
 
 def _asker(model: ModelConfig, cache: RecordCache, images: ImageStore, temperature: float, max_tokens: int,
            parse_retries: int = 0) -> Asker:
-    return Asker(
-        lambda: build_engine(model),
+    return Asker.for_model(
+        model,
         SamplingParams(temperature=temperature, max_tokens=max_tokens),
         retries=parse_retries,
         retry_temperature=max(temperature, 0.7),
         rank=known_values,
         cache=cache,
         load_image=images.load,
-        concurrency=model.batch_size,
-        flush_every=model.batch_size,
     )
 
 

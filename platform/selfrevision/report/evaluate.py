@@ -16,7 +16,7 @@ from typing import Any
 import pyarrow.parquet as pq
 
 from selfrevision.evaluate.judge import CRITERIA, side_of
-from selfrevision.evaluate.records import JUDGMENTS_FILE, RESULTS_JSON, judgment_columns
+from selfrevision.evaluate.records import AGREEMENT_MD, JUDGMENTS_FILE, RESULTS_JSON, judgment_columns
 from selfrevision.report import page
 from selfrevision.report.rundir import RunDir
 
@@ -84,7 +84,7 @@ def build(run: RunDir, summary: dict[str, Any], cards_per_group: int = page.DEFA
     subtitle = f"evaluate · {run.location} · status {summary.get('status', '?')} · suite {summary.get('suite', '?')}"
     results = run.json(RESULTS_JSON)
     if results is None:
-        agreement = run.text("agreement.md")
+        agreement = run.text(AGREEMENT_MD)
         body = page.pre(agreement) if agreement else page.key_values(summary)
         return page.render_page("Evaluate run report", subtitle, [page.section("Results", body)])
     comparisons = results.get("comparisons", [])

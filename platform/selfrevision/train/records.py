@@ -8,8 +8,9 @@ take the file name and the prompt formats from here.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from typing import Any, Literal, get_args
+
+from selfrevision.io.filesystems import join_uri, resolve_filesystem
 
 METADATA_FILE = "selfrevision.json"
 # How a checkpoint is prompted: the bare request (the paper's SFT format) or a planning prompt.
@@ -17,6 +18,11 @@ PromptFormat = Literal["bare_request", "planning_instruction"]
 PROMPT_FORMATS: tuple[str, ...] = get_args(PromptFormat)
 
 
-def read_metadata(folder: str | Path) -> dict[str, Any]:
-    """The metadata of a local checkpoint folder."""
-    return json.loads((Path(folder) / METADATA_FILE).read_text())
+def read_metadata(checkpoint: str) -> tuple[dict[str, Any], str]:
+    """The metadata of a checkpoint (a local folder or an object-store URI), and a stamp that changes
+    whenever the file is rewritten (its modification time): what tells a retrained checkpoint at the
+    same path from the old one. Raises ``OSError`` (no such file) or ``ValueError`` (not JSON)."""
+    fs, path = resolve_filesystem(join_uri(checkpoint, METADATA_FILE))
+    with fs.open_input_stream(path) as handle:
+        meta = json.loads(handle.read().decode())
+    return meta, str(fs.get_file_info(path).mtime_ns)
