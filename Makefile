@@ -58,7 +58,7 @@ run-main:
 
 run-vllm:
 	@echo "== vLLM suite (.venv-vllm): pytest tests/vllm"
-	.venv-vllm/bin/python -m pytest tests/vllm -q -rs --durations=15 -p no:cacheprovider $(PYTEST_ARGS)
+	SELFREVISION_MAIN_PYTHON=$(abspath $(PY)) .venv-vllm/bin/python -m pytest tests/vllm -q -rs --durations=15 -p no:cacheprovider $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check platform pipelines benchmarks jobs tests infra docs

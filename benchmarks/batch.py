@@ -79,7 +79,7 @@ def run(scale: float = 1.0, reps: int = 1) -> dict[str, Any]:
             if owns_ray:
                 ray.shutdown()
         batches = len(server.batches)
-    modes = {mode: {"wall_s": t["median_s"], **t["result"]} for mode, t in timings.items()}
+    modes = {mode: {"wall_s": t["median_s"], "times_s": t["times_s"], **t["result"]} for mode, t in timings.items()}
     sync, batch = modes["sync"]["cost_usd"], modes["batch"]["cost_usd"]
     return {
         "images": n,

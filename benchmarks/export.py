@@ -70,7 +70,8 @@ def run_once(run: Path, n: int, work: Path) -> dict[str, Any]:
 
     name = f"export-{n}-{time.monotonic_ns()}"
     cfg = load_config(ExportConfig, conf_dir() / "export.yaml", [
-        f"input={run}", f"output_dir={work}", f"run_name={name}", f"data.dev_size={min(100, n // 8)}"])
+        f"input={run}", f"output_dir={work}", f"run_name={name}", f"data.dev_size={min(100, n // 8)}",
+        "wandb.mode=disabled"])
     before = psutil.Process().memory_info().rss / 2**20
     sampler = MemorySampler()
     sampler.start()

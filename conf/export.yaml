@@ -29,7 +29,7 @@ license: other         # the card's license id
 push_to_hub: null      # ORG/NAME: upload the folder to this Hub dataset repo (needs HF_TOKEN)
 private: true          # a new Hub repo is private
 wandb:
-  mode: disabled       # the export logs nothing to W&B
+  mode: offline        # the exported folder becomes a W&B dataset artifact (disabled: nothing logged)
 ray:
   address: null        # not used: the export runs in the driver, without Ray
   num_cpus: null

@@ -1,5 +1,6 @@
 # The train job's defaults: the paper's SFT recipe on the tiny local Qwen2.5-VL (random weights).
-# input= is a distill run folder (its <model name>/shards are read) or a shard folder itself.
+# input= is a distill run folder (its <model name>/shards are read), a shard folder itself, or a folder
+# jobs/export.py wrote (sft for method=sft, preference for method=dpo: its splits and text as exported).
 # Every key can be overridden as key=value, e.g. model=Qwen/Qwen2.5-VL-3B-Instruct scaling.num_workers=2.
 output_dir: runs
 input: null

@@ -5,7 +5,8 @@ the shards decides every row's split by the train job's rule (:func:`selfrevisio
 the second reads the shards again one at a time, only the columns the format needs, and hands
 each kept row's record to the split writer, which holds at most ``rows_per_file`` records per
 split. No Ray: the job reads and writes files in the driver. The upload is ``huggingface_hub``'s
-``create_repo`` and ``upload_folder`` of the finished folder.
+``create_repo`` and ``upload_folder`` of the finished folder; the folder is also logged to W&B as a
+``dataset`` artifact (``export-<run_name>``, the name its card records for the train job to use).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from selfrevision.export.writer import CARD, SplitWriter, check_folder, prepare_
 from selfrevision.io import iter_shards
 from selfrevision.io.filesystems import is_remote
 from selfrevision.runtime import RunContext
+from selfrevision.tracking import Tracker, export_artifact_name
 
 
 def output_folder(cfg: ExportConfig, ctx: RunContext) -> Path:
@@ -54,6 +56,13 @@ def push(cfg: ExportConfig, folder: Path) -> str:
     return commit.commit_url
 
 
+def track(cfg: ExportConfig, ctx: RunContext, folder: Path, metadata: dict[str, Any]) -> None:
+    """The exported folder as this run's ``dataset`` artifact, under the name its card records."""
+    tracker = Tracker(cfg.wandb, ctx.run_dir, cfg.run_name, cfg.model_dump(mode="json"), job_type="export")
+    tracker.log_dataset(str(folder), metadata, name=export_artifact_name(cfg.run_name))
+    tracker.finish()
+
+
 def run_export(cfg: ExportConfig, ctx: RunContext) -> dict[str, Any]:
     import datasets
 
@@ -73,6 +82,8 @@ def run_export(cfg: ExportConfig, ctx: RunContext) -> dict[str, Any]:
     pushed = push(cfg, folder) if cfg.push_to_hub else None
     if pushed:
         print(f"export: pushed to {pushed}", flush=True)
+    splits = {split: figures["examples"] for split, figures in totals.items()}
+    track(cfg, ctx, folder, {"format": cfg.format, "model": plan.model, "source": plan.shards, **splits})
     return {"output": str(folder), "format": cfg.format, "model": plan.model, "shards": plan.shards,
-            "splits": {split: figures["examples"] for split, figures in totals.items()}, "data": plan.counts,
+            "splits": splits, "data": plan.counts,
             "pushed": pushed}

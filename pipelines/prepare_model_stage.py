@@ -95,29 +95,32 @@ class ModelStage:
         if self.admits and not await self.budget.admit():
             row["reasons"] = [*row["reasons"], BUDGET_EXHAUSTED]
             return
-        await self.process(row)
+        # The image that prices the rest goes synchronously (see Asker._within_budget).
+        sync = self.admits and batched(self.model) and await self.budget.pricing()
+        await self.process(row, sync)
         cols = [_COLUMNS[step] for step in self.steps]
         calls, prompt, completion = (sum(row[f"{c}_{k}"] or 0 for c in cols)
                                      for k in ("attempts", "prompt_tokens", "completion_tokens"))
         used = usage(calls, prompt, completion,
-                     cost_usd(pricing_of(self.model), prompt, completion, batch=batched(self.model)))
+                     cost_usd(pricing_of(self.model), prompt, completion, batch=batched(self.model) and not sync))
         await (self.budget.settle if self.admits else self.budget.charge)(used)
 
-    async def process(self, row: dict) -> None:
-        """Run this model's steps on one pending image (decoded once for all of them)."""
+    async def process(self, row: dict, sync: bool = False) -> None:
+        """Run this model's steps on one pending image (decoded once for all of them); ``sync``: every call
+        on the engine's per-request path, even in Batch API mode."""
         image = open_model_image(row["model_image"])
         if "filter" in self.steps:
-            await self.run_filter(row, image)
+            await self.run_filter(row, image, sync)
         if "goals" in self.steps and row["status"] == PENDING:
-            await self.run_goals(row, image)
+            await self.run_goals(row, image, sync)
 
     async def _ask(self, row: dict, image: Image.Image, stage: str, prefix: str, prompt: PromptTemplate,
-                   parse: Callable[[str], ParseResult]) -> Answer:
+                   parse: Callable[[str], ParseResult], sync: bool) -> Answer:
         """Ask about ``row``'s image for ``stage`` and note what it cost in the row's ``<prefix>_*`` columns.
         The image goes with its encoded bytes, which an engine sending images as stored sends."""
         query = Query(f"{stage}/{row['image_id']}", prompt.render(), row["image_id"], image,
                       image_data=row["model_image"], guided=self.guided[stage])
-        outcome = await self.askers[stage].answer(query, parse)
+        outcome = await self.askers[stage].answer(query, parse, sync)
         row.update({
             f"{prefix}_reply": outcome.reply,
             f"{prefix}_attempts": outcome.attempts,
@@ -129,11 +132,11 @@ class ModelStage:
         })
         return outcome
 
-    async def run_filter(self, row: dict, image: Image.Image) -> None:
+    async def run_filter(self, row: dict, image: Image.Image, sync: bool = False) -> None:
         keep_if = self.filter.keep_if
         parse, keep = READERS[self.filter.parsing]
         outcome = await self._ask(row, image, "filter", "filter", self.filter_prompt,
-                                  lambda text: parse(text, keep_if))
+                                  lambda text: parse(text, keep_if), sync)
         verdict = outcome.value if isinstance(outcome.value, dict) else None
         row["filter_verdict"] = json.dumps(verdict) if verdict is not None else None
         if outcome.error:
@@ -149,9 +152,10 @@ class ModelStage:
         else:  # keep: on to goal generation, with the reason noted
             row["reasons"] = [*row["reasons"], "filter_invalid_reply"]
 
-    async def run_goals(self, row: dict, image: Image.Image) -> None:
+    async def run_goals(self, row: dict, image: Image.Image, sync: bool = False) -> None:
         n = self.goals.requests_per_image
-        outcome = await self._ask(row, image, "goals", "goal", self.goal_prompt, lambda text: parse_goals(text, n))
+        outcome = await self._ask(row, image, "goals", "goal", self.goal_prompt, lambda text: parse_goals(text, n),
+                                  sync)
         if outcome.ok:
             row["goals"] = [
                 {

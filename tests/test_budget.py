@@ -129,7 +129,7 @@ def test_the_first_prepare_model_stage_leaves_a_refused_image_pending_and_a_late
                                     engine_factory=lambda m: engine, budget=budget, admits=True)
     calls = []
 
-    async def process(row):
+    async def process(row, sync=False):
         calls.append(row["image_id"])
         row.update(goal_attempts=1, goal_prompt_tokens=10, goal_completion_tokens=5)
 
@@ -295,3 +295,38 @@ def test_prepare_estimates_then_stops_at_its_budget_and_a_rerun_decides_every_im
     decisions = read_shards(str(tmp_path / "capped" / "decisions")).to_pylist()
     assert code == 0 and summary["status"] == "ok"
     assert len(decisions) == 10 and len({r["image_id"] for r in decisions}) == 10
+
+
+@pytest.mark.timeout(120)
+def test_evaluate_admits_generated_plans_and_judge_queries_under_one_budget(tmp_path, monkeypatch):
+    """A generated source's plan queries spend the same cap as the judge: a cap the first plan passes
+    stops every other call (exit 3); a rerun with no cap asks each remaining query once."""
+    from pipelines.evaluate_job import run_evaluation
+    from selfrevision.evaluate.config import EvaluateConfig
+    from tests.fakes.openai_server import FakeOpenAIServer
+    from tests.test_evaluate_job import KEY, KEY_ENV, make_distill_run, responder
+
+    monkeypatch.setenv(KEY_ENV, KEY)
+    run = make_distill_run(tmp_path / "distill", n=4)
+    out = tmp_path / "out"
+    with FakeOpenAIServer(responder=responder) as server:
+        openai = f"{{base_url: '{server.base_url}', api_key_env: {KEY_ENV}}}"
+        argv = [f"input={run}", f"output_dir={out}", "wandb.mode=disabled",
+                f"judge.model.openai.base_url={server.base_url}", f"judge.model.openai.api_key_env={KEY_ENV}",
+                f"sources={{gpt4o: {{kind: generate, model: {{path: gpt-4o, engine: openai, openai: {openai}}}}}}}",
+                "comparisons=[{target: gpt4o, baseline: 'tiny-a:p0'}]"]
+        code = run_job("evaluate", EvaluateConfig, run_evaluation, [*argv, "run_name=capped",
+                                                                    "budget.max_cost_usd=0.000001"])
+        first = [r.texts()[-1] for r in server.requests]
+        assert code == BUDGET_EXHAUSTED_EXIT
+        summary = json.loads((out / "capped" / "summary.json").read_text())
+        assert summary["status"] == "budget_exhausted" and summary["budget"]["admitted"] == 1
+        assert len(first) == 1 and not first[0].startswith("You will be given")  # one plan, then nothing
+        assert summary["cost_usd"] == pytest.approx(summary["budget"]["spent_usd"], abs=1e-6)
+        assert summary["cost_usd"] > 1e-6  # the one plan it asked passed the cap
+
+        assert run_job("evaluate", EvaluateConfig, run_evaluation, [*argv, "run_name=rest"]) == 0
+    plans = [r.texts()[-1] for r in server.requests if not r.texts()[-1].startswith("You will be given")]
+    assert len(plans) == 4 and len(set(plans)) == 4  # every example's plan asked once across both runs
+    rest = json.loads((out / "rest" / "summary.json").read_text())
+    assert rest["status"] == "ok" and rest["judge_calls"] > 0 and not any("gpt4o" in k for k in rest["plan_errors"])

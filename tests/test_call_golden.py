@@ -76,7 +76,7 @@ def loop_examples() -> list[LoopExample]:
 
 def loop_golden() -> dict:
     results = sorted(run_examples(loop_engine(), loop_examples(), LoopConfig(**CONFIG)), key=lambda r: r.example_id)
-    timing = {"wall_time_s", "engine_time_s"}
+    timing = {"wall_time_s", "engine_time_s", "engine_busy_s"}
     return {r.example_id: {k: v for k, v in r.to_row().items() if k not in timing} for r in results}
 
 

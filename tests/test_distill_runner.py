@@ -313,3 +313,25 @@ def test_async_loop_matches_one_by_one_on_a_real_tiny_qwen(tiny_qwen_path):
         assert [s.output for s in r.trace] == [s.output for s in b.trace]
         assert [s.margin for s in r.trace] == pytest.approx([s.margin for s in b.trace], abs=1e-3)
         assert r.completion_tokens == b.completion_tokens > 0
+
+
+def _union_s(spans) -> float:
+    """How long at least one of the ``(call, start, end)`` spans was open."""
+    total, reach = 0.0, float("-inf")
+    for _, start, end in sorted(spans, key=lambda s: s[1]):
+        total += max(0.0, end - max(start, reach))
+        reach = max(reach, end)
+    return total
+
+
+@pytest.mark.parametrize("max_active", [1, 3])
+def test_the_examples_shares_of_engine_busy_time_add_up_to_the_time_a_call_was_in_flight(max_active):
+    """engine_busy_s splits each moment between the examples awaiting then: summed, the engine's busy
+    time (the union of its calls' spans), which overlapping engine_time_s overstates ~max_active-fold."""
+    engine = make_engine(delay=lambda call: 0.01)
+    results = list(run_examples(engine, examples(), LoopConfig(strategy="crv", max_rounds=2), max_active=max_active))
+    busy, union = sum(r.engine_busy_s for r in results), _union_s(engine.spans)
+    assert busy == pytest.approx(union, rel=0.1)
+    assert all(0 < r.engine_busy_s <= r.engine_time_s + 1e-9 for r in results)
+    overlap = sum(r.engine_time_s for r in results) / busy
+    assert overlap == pytest.approx(1.0, abs=0.05) if max_active == 1 else overlap > 2.0

@@ -19,6 +19,7 @@ from pipelines.export_job import run_export
 from selfrevision.config import load_config
 from selfrevision.config.loader import config_yaml
 from selfrevision.distill.config import DistillConfig
+from selfrevision.errors import ConfigError
 from selfrevision.export.config import ExportConfig
 from selfrevision.export.formats import verify_margin
 from selfrevision.io import ShardWriter
@@ -33,9 +34,10 @@ COMMIT_URL = "https://huggingface.co/datasets/org/plans/commit/1"
 
 
 def export(tmp_path: Path, run: Path, *args: str, name: str = "export") -> Path:
-    """The job run in-process; the dataset folder it wrote."""
+    """The job run in-process (W&B off unless ``args`` turn it on); the dataset folder it wrote."""
     code = run_job("export", ExportConfig, run_export, [f"input={run}", f"output_dir={tmp_path / 'runs'}",
-                                                        f"run_name={name}", *args], report=False)
+                                                        f"run_name={name}", "wandb.mode=disabled", *args],
+                   report=False)
     summary = json.loads((tmp_path / "runs" / name / "summary.json").read_text())
     assert code == 0, summary
     return Path(summary["output"])
@@ -190,6 +192,11 @@ def test_the_card_says_what_made_the_data(tmp_path):
     meta = card.data.to_dict()
     assert meta["license"] == "cc-by-4.0" and meta["task_categories"] == ["image-text-to-text"]
     assert meta["size_categories"] == ["n<1K"]
+    system = load_splits(train_config(f"input={run}", "data.dev_size=2")).spec.system_prompt
+    assert meta["selfrevision"] == {"format": "sft", "model": MODEL, "source": str(run / MODEL / "shards"),
+                                    "wandb_artifact": "export-export", "prompt": {
+                                        "prompt_format": "bare_request", "prompt_id": None, "wrap_plan_tags": False,
+                                        "system_prompt": system}}
     assert meta["configs"] == [{"config_name": "default", "data_files": [
         {"split": "train", "path": "data/train-*"}, {"split": "dev", "path": "data/dev-*"}]}]
     info = meta["dataset_info"]
@@ -204,6 +211,52 @@ def test_the_card_says_what_made_the_data(tmp_path):
     software = yaml.safe_load(text.split("## Software", 1)[1].split("```yaml", 1)[1].split("```", 1)[0])
     assert software["export_config"]["format"] == "sft" and software["git_commit"]
     assert "loop:\n  strategy: crv_reference" in text  # the run's resolved config, as written
+
+
+@pytest.mark.parametrize("method, fmt", [("sft", "sft"), ("dpo", "preference")])
+def test_the_train_job_trains_on_an_export_as_on_its_run(tmp_path, method, fmt):
+    """An export folder as the train job's input gives the examples, splits and prompt the run gives."""
+    from selfrevision.train.data import example_image
+
+    run = messy_run(tmp_path / "run")
+    args = ["data.dev_size=2", "data.prompt_format=planning_instruction", f"method={method}"]
+    direct = load_splits(train_config(f"input={run}", *args))
+    folder = export(tmp_path, run, *args[:2], f"format={fmt}")
+    exported = load_splits(train_config(f"input={folder}", f"method={method}", "data.dev_size=1"))
+    assert exported.spec.metadata() == direct.spec.metadata() and exported.shards == str(folder)
+    assert exported.counts == {"rows": len(direct.train) + 2, "usable": len(direct.train) + 2,
+                               "train": len(direct.train), "dev": 2}
+    texts = ("example_id", "system", "user", "completion", *(["rejected"] if method == "dpo" else []))
+    for ours, theirs in ((exported.train, direct.train), (exported.dev, direct.dev)):
+        assert sorted([e[k] for k in texts] for e in ours) == sorted([e[k] for k in texts] for e in theirs)
+    by_id = {e["example_id"]: e for e in direct.train}
+    for example in exported.train:
+        assert example["image_path"] is None and example["image_bytes"]
+        assert example_image(example, 96 * 72, 1).tobytes() == (
+            example_image(by_id[example["example_id"]], 96 * 72, 1).tobytes())
+    other = "dpo" if method == "sft" else "sft"
+    with pytest.raises(ConfigError, match=f"a {fmt} export; method={other} trains on"):
+        load_splits(train_config(f"input={folder}", f"method={other}"))
+
+
+def test_the_export_is_the_dataset_artifact_train_uses(tmp_path, monkeypatch):
+    from selfrevision.config.schema import WandbConfig
+    from selfrevision.tracking import Tracker
+    from tests.test_lineage import artifact_records
+
+    for key in ("WANDB_DATA_DIR", "WANDB_CACHE_DIR", "WANDB_ARTIFACT_DIR", "WANDB_CONFIG_DIR"):
+        monkeypatch.setenv(key, str(tmp_path / "wandb-home" / key.lower()))
+    folder = export(tmp_path, write_distill_run(tmp_path / "run"), "data.dev_size=2", "wandb.mode=offline",
+                    name="shared")
+    splits = load_splits(train_config(f"input={folder}", "data.dev_size=1"))
+    train = Tracker(WandbConfig(mode="offline"), tmp_path / "train", "t", {}, job_type="train")
+    train.use_dataset(splits.shards, splits.artifact)
+    train.finish()
+    [logged] = artifact_records(tmp_path / "runs" / "shared")
+    [used] = artifact_records(tmp_path / "train")
+    assert logged["name"] == used["name"] == splits.artifact == "export-shared"
+    assert (logged["type"], logged["used"], used["used"]) == ("dataset", False, True)
+    assert logged["digest"] == used["digest"]
 
 
 def test_push_to_hub_is_the_librarys_upload_of_the_folder(tmp_path, monkeypatch):

@@ -78,6 +78,24 @@ def test_a_stage_goes_as_one_batch_matched_back_by_custom_id_at_half_price(tmp_p
     assert entry["batch_id"] == "batch_1" and entry["input_file_id"] == "file-1" and len(entry["requests"]) == 7
 
 
+def test_under_a_budget_the_pricing_query_goes_synchronously_and_the_rest_as_one_batch_at_its_price(tmp_path):
+    """The budget's first admission waits for nothing else, so it is asked on the per-request path; the
+    others, admitted once it has settled, make one batch; the budget spends what the asker reports."""
+    from selfrevision.budget import Budget
+
+    with FakeBatchServer(echo) as server:
+        asker = batch_asker(server, tmp_path)
+        asker.budget = budget = Budget(max_cost_usd=1.0)
+        answers = ask_all(asker, questions(7))
+    assert all(a.reply == f"answer to question {k[1:]}" for k, a in answers.items())
+    [sync] = server.sync_requests()
+    [batch] = server.batches
+    in_batch = {f"question {line.split('#')[0][1:]}" for line in custom_ids(server, batch)}
+    assert len(in_batch) == 6 and sync.texts()[-1] not in in_batch
+    assert asker.usage["prompt_tokens"] == 2 and asker.batch_usage["prompt_tokens"] == 6 * 2
+    assert budget.spent == pytest.approx(asker.cost_usd) and budget.settled == 7
+
+
 def test_the_lines_of_an_expired_batch_it_did_not_run_are_asked_synchronously(tmp_path):
     with FakeBatchServer(echo, outcomes=["expired"]) as server:
         asker = batch_asker(server, tmp_path)

@@ -46,6 +46,7 @@ SHARD_COLUMNS: list[tuple[str, str]] = [
     ("error", "string"),
     ("node_id", "string"),
     ("finished_at", "double"),  # added (issue 25): each example's finish time, appended last
+    ("engine_busy_s", "double"),  # added (issue 25): its share of the engine's busy time, appended last
 ]
 JUDGMENT_COLUMNS: list[tuple[str, str]] = [
     ("dataset", "large_string"),

@@ -530,3 +530,21 @@ def test_examples_finished_over_the_run_follow_each_examples_own_finish_time():
         stats.add({**base, "finished_at": at}, [])
     assert _throughput(stats.finish_times) == [(0.0, 0.0), (0.0, 1.0), (0.5, 2.0), (1.5, 3.0)]
     assert _throughput([(1000.0, 4)]) == [(0.0, 0.0), (0.0, 4.0)]  # an old shard: its rows at its mtime
+
+
+def test_the_time_chart_sets_this_starts_wall_time_beside_its_engines_busy_time():
+    """Summed per-example engine time overstates a run whose examples overlap (885 s against a 55 s run);
+    the chart compares this start's wall time with the summed engine-busy shares of the examples it
+    finished (an earlier start's examples left out), and says so where a run recorded neither."""
+    from selfrevision.report.distill import ModelStats, _model_sections
+
+    stats = ModelStats(since=1000.0)
+    base = {"error": None, "improved": False, "rounds": 1, "n_calls": 3, "prompt_tokens": 1, "completion_tokens": 1,
+            "wall_time_s": 50.0, "engine_time_s": 40.0, "flags": "{}"}
+    for at, busy in ((900.0, 30.0), (1010.0, 12.5), (1050.0, 20.0)):
+        stats.add({**base, "finished_at": at, "engine_busy_s": busy}, [])
+    html = _model_sections("m", stats, {}, 55.0)
+    assert "<h3>this start&#x27;s time, s</h3>" in html
+    assert "<title>this start&#x27;s wall time: 55 s</title>" in html
+    assert "<title>engines busy (a call in flight), summed over replicas: 32.5 s</title>" in html
+    assert "no wall time or engine busy time" in _model_sections("m", ModelStats(), {}, 55.0)

@@ -1,7 +1,8 @@
 """method=dpo: preference pairs from a distill run (the final plan chosen over p0), asked as SFT asks,
 batched by TRL's own vision preference collator; then the train job with 2 Ray Train workers (full
 fine-tuning under ZeRO-2 with TRL's reference copy; LoRA under ZeRO-3 with the adapters switched off
-as the reference), whose export loads as an evaluate source and whose W&B runs record the lineage."""
+as the reference), one reading the distill run, one its export as a preference set; each checkpoint
+loads as an evaluate source, and the W&B runs record the lineage (export -> checkpoint)."""
 
 from __future__ import annotations
 
@@ -12,9 +13,11 @@ from test_train_lora import evaluate_plans
 from test_train_ray import assert_loads_and_generates, job_args, summary_of
 from transformers import AutoProcessor
 
+from pipelines.export_job import run_export
 from pipelines.train_job import run_train
+from selfrevision.export.config import ExportConfig
 from selfrevision.runtime import run_job
-from selfrevision.tracking import dataset_artifact_name, model_artifact_name
+from selfrevision.tracking import export_artifact_name, model_artifact_name
 from selfrevision.train.config import TrainConfig
 from selfrevision.train.data import PlanCollator, load_splits, select_rows
 from selfrevision.train.preference import PreferenceCollator
@@ -65,19 +68,27 @@ def test_dpo_refuses_the_sft_only_recipe_switches():
 
 @pytest.mark.slow
 @pytest.mark.timeout(400)
-def test_zero2_dpo_moves_the_loss_and_records_its_lineage(ray_local, tmp_path, tiny_qwen_path):
+def test_zero2_dpo_on_an_exported_preference_set_records_its_lineage(ray_local, tmp_path, tiny_qwen_path):
+    """The distill run exported as a preference set (jobs/export.py), then trained on as exported."""
     args = job_args(tmp_path, tiny_qwen_path, "dpo", *DPO, "wandb.mode=offline")
-    assert run_job("train", TrainConfig, run_train, argv=args) == 0
+    exported = run_job("export", ExportConfig, run_export, [
+        f"input={tmp_path / 'distill'}", "format=preference", "data.dev_size=1", f"output_dir={tmp_path / 'runs'}",
+        "run_name=pairs", "wandb.mode=offline"], report=False)
+    assert exported == 0
+    folder = summary_of(tmp_path, "pairs")["output"]
+    assert run_job("train", TrainConfig, run_train, argv=[*args, f"input={folder}"]) == 0
     summary = summary_of(tmp_path, "dpo")
     assert summary["method"] == "dpo" and summary["steps"] == 6 and summary["data"]["train"] == 3
+    assert summary["data"]["shards"] == folder
     assert summary["last_loss"] < summary["first_loss"], summary  # from log 2 (policy = reference) down
     assert_loads_and_generates(summary)
     evaluate_plans(summary["best_checkpoint"], tmp_path / "distill", tmp_path / "cache")
 
-    # The worker used the distill shards, the driver logged the export, on the same W&B run.
+    # The export logged its folder; the worker used it and the driver logged the checkpoint, on one W&B run.
+    [written] = artifact_records(tmp_path / "runs" / "pairs")
     used, logged = artifact_records(tmp_path / "runs" / "dpo")
-    assert (used["name"], used["type"], used["used"]) == (
-        dataset_artifact_name(summary["data"]["shards"]), "dataset", True)
+    assert (used["name"], used["type"], used["used"]) == (export_artifact_name("pairs"), "dataset", True)
+    assert (written["name"], written["used"], written["digest"]) == (used["name"], False, used["digest"])
     assert (logged["name"], logged["type"], logged["used"]) == (model_artifact_name("dpo"), "model", False)
     assert used["run"] == logged["run"]
 

@@ -7,7 +7,8 @@ Judging runs in the driver through the engine's own concurrency (the OpenAI engi
 GPU) rather than as a Ray Data pipeline: an evaluation is hundreds to a few thousand calls, mostly
 remote and cached, and the cache, the order-swapping and the per-comparison bookkeeping are
 simplest in one process. So is the budget (``budget.max_cost_usd``): one in-process
-:class:`~selfrevision.budget.Budget` admits each judge query the cache does not answer; with
+:class:`~selfrevision.budget.Budget` admits each plan query of a generated or checkpoint source and
+each judge query the cache does not answer; with
 ``estimate=true`` the suite runs on a seeded sample of the examples and that budget records the
 queries' usage for the projection.
 """
@@ -155,11 +156,11 @@ def run_judge_suite(cfg: EvaluateConfig, ctx: RunContext) -> SuiteRun:
     evalsets = {d.name: load_evalset(d, images) for d in dataset_configs(cfg)}
     sampled = _sample_examples(cfg, evalsets) if cfg.estimate.enabled else (0, 0)
     caches = record_caches(cfg.cache, cfg.output_dir, "judgments", "plans")
-    resolver = PlanResolver(cfg, caches["plans"])
+    budget = Budget(None if cfg.estimate.enabled else cfg.budget.max_cost_usd, record=cfg.estimate.enabled)
+    resolver = PlanResolver(cfg, caches["plans"], budget)
     cells = build_cells(cfg, evalsets, resolver)
     asker = judge_asker(cfg.judge, caches["judgments"], images)
-    asker.budget = budget = Budget(None if cfg.estimate.enabled else cfg.budget.max_cost_usd,
-                                   record=cfg.estimate.enabled)
+    asker.budget = budget
     verdicts, absolute = _judge(cfg, cells, asker)
     results = _comparisons(cfg, cells, verdicts)
     meta = judge_meta(cfg.judge) | {"unparsed_policy": cfg.unparsed, "failed_policy": cfg.failed, "seed": cfg.seed,

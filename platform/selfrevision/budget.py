@@ -5,7 +5,8 @@ estimate that projects a whole run from a sample (docs/job-contract.md, "Cost").
 first call and *settled* with what its calls cost when it ends. An admission reserves the expected
 cost of one input (the mean of those settled so far) for every input still in flight, and a new one
 is admitted only while ``spent + reserved + expected <= max_cost_usd``; before any input has settled,
-one at a time (the first one's cost is unknown). The first refusal is final (the budget is
+one at a time (the first one's cost is unknown; in Batch API mode that one is asked synchronously,
+so the first batch is not a batch of one that every other input waits for). The first refusal is final (the budget is
 *exhausted*): nothing new starts, the inputs in flight finish and are written, and the job ends with
 status ``budget_exhausted``. The spend therefore stops within about one input's cost of the cap.
 Calls made for an input after its admission point (prepare's goals on a second model) are
@@ -39,6 +40,8 @@ class Admission(Protocol):
     :class:`SharedBudget`."""
 
     async def admit(self) -> bool: ...
+
+    async def pricing(self) -> bool: ...
 
     async def settle(self, used: dict[str, Any]) -> None: ...
 
@@ -97,6 +100,11 @@ class Budget:
             self.refused += 1
             return False
 
+    async def pricing(self) -> bool:
+        """Whether the input just admitted is the one that prices the rest (a cap, nothing settled yet):
+        the others wait for it, so a caller in Batch API mode asks it synchronously."""
+        return self.max_cost_usd is not None and not self.settled
+
     async def settle(self, used: dict[str, Any]) -> None:
         """An admitted input ended, having used ``used`` (:func:`usage`)."""
         self.in_flight -= 1
@@ -137,6 +145,9 @@ class SharedBudget:
 
     async def admit(self) -> bool:
         return await self.actor.admit.remote()
+
+    async def pricing(self) -> bool:
+        return await self.actor.pricing.remote()
 
     async def settle(self, used: dict[str, Any]) -> None:
         await self.actor.settle.remote(used)

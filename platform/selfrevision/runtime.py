@@ -166,6 +166,7 @@ def _call_main(job: str, main: Callable[[C, RunContext], dict[str, Any]], cfg: C
 def _close_run(job: str, ctx: RunContext, summary: dict[str, Any], code: int, report: bool = True) -> int:
     """``summary.json`` last (its presence says the run ended), the run's report, and the one line saying
     where the outputs are; the exit code, made a failure when the summary could not be written."""
+    summary["started_at"] = ctx.started  # UNIX seconds: what a report counts as this start's
     summary["wall_time_s"] = round(time.time() - ctx.started, 3)
     location = ctx.uri()
     try:

@@ -6,13 +6,15 @@ call a no-op. Only rank 0 / the driver should create a tracker.
 
 Lineage (W&B's artifact graph: distilled data -> checkpoint -> evaluation) is built here and only
 here, so that producer and consumer build the same artifact and W&B sees one version: distill logs
-each model's shard folder as a ``dataset`` artifact (:meth:`Tracker.log_dataset`), train uses it
-(:meth:`Tracker.use_dataset`) and logs the exported checkpoint as a ``model`` artifact
-(:meth:`Tracker.log_model`), evaluate uses the checkpoints it judged (:meth:`Tracker.use_model`).
-An artifact's name comes from what both ends know (the shard folder's run and model; the train
-run's name, which every checkpoint's ``selfrevision.json`` records), its version from its contents.
-A small local shard folder is uploaded; an object-store one or one over :data:`UPLOAD_LIMIT_BYTES`
-is a reference (its objects' ETags, or for a large local one its file paths, not its bytes).
+each model's shard folder as a ``dataset`` artifact (:meth:`Tracker.log_dataset`), export logs the
+data set it wrote as one too (named :func:`export_artifact_name`, a name its dataset card records),
+train uses what it read (:meth:`Tracker.use_dataset`) and logs the exported checkpoint as a
+``model`` artifact (:meth:`Tracker.log_model`), evaluate uses the checkpoints it judged
+(:meth:`Tracker.use_model`). An artifact's name comes from what both ends know (the shard folder's
+run and model; the name an export's card records; the train run's name, which every checkpoint's
+``selfrevision.json`` records), its version from its contents. A small local folder is uploaded;
+an object-store one or one over :data:`UPLOAD_LIMIT_BYTES` is a reference (its objects' ETags, or
+for a large local one its file paths, not its bytes).
 Checkpoints are always references.
 """
 
@@ -38,6 +40,11 @@ def dataset_artifact_name(shards: str) -> str:
     parts = [p for p in shards.rstrip("/").split("/") if p]
     named = parts[-3:-1] if parts[-1] == "shards" else parts[-2:]
     return slug("-".join(["distill", *named]), ARTIFACT_NAME_UNSAFE)[:128]
+
+
+def export_artifact_name(run_name: str) -> str:
+    """The data set the export run ``run_name`` wrote."""
+    return slug(f"export-{run_name}", ARTIFACT_NAME_UNSAFE)[:128]
 
 
 def model_artifact_name(run_name: str) -> str:
@@ -105,8 +112,8 @@ class Tracker:
         if self.run is not None and values:
             self.run.log({key: self._wandb.Histogram(values)})
 
-    def _dataset_artifact(self, shards: str, metadata: dict[str, Any] | None = None):
-        artifact = self._wandb.Artifact(dataset_artifact_name(shards), type="dataset", metadata=metadata)
+    def _dataset_artifact(self, shards: str, metadata: dict[str, Any] | None = None, name: str | None = None):
+        artifact = self._wandb.Artifact(name or dataset_artifact_name(shards), type="dataset", metadata=metadata)
         local = shards.removeprefix("file://")
         if is_remote(shards):
             artifact.add_reference(shards)
@@ -141,13 +148,14 @@ class Tracker:
         except Exception as exc:  # any failure of wandb's storage handlers
             print(f"wandb: warning: {what} {uri} not recorded: {type(exc).__name__}: {exc}", flush=True)
 
-    def log_dataset(self, shards: str, metadata: dict[str, Any] | None = None) -> None:
-        """A distill model's shard folder, as this run's output."""
-        self._record("dataset", shards, lambda: self.run.log_artifact(self._dataset_artifact(shards, metadata)))
+    def log_dataset(self, shards: str, metadata: dict[str, Any] | None = None, name: str | None = None) -> None:
+        """A distill model's shard folder (or, with its ``name``, an exported data set), as this run's output."""
+        self._record("dataset", shards,
+                     lambda: self.run.log_artifact(self._dataset_artifact(shards, metadata, name)))
 
-    def use_dataset(self, shards: str) -> None:
-        """The shard folder this run trains on, as its input."""
-        self._record("dataset", shards, lambda: self._use(self._dataset_artifact(shards)))
+    def use_dataset(self, shards: str, name: str | None = None) -> None:
+        """The shard folder (or the exported data set ``name``) this run trains on, as its input."""
+        self._record("dataset", shards, lambda: self._use(self._dataset_artifact(shards, name=name)))
 
     def log_model(self, checkpoint: str, run_name: str, metadata: dict[str, Any] | None = None) -> None:
         """The train run's exported checkpoint, as this run's output."""

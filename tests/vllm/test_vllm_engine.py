@@ -9,11 +9,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import subprocess
 
 import pytest
 
 from selfrevision.engines import ChatRequest, EngineError, SamplingParams, image_part, user_message
 from selfrevision.engines.vllm_engine import CPU_SETTINGS
+from selfrevision.paths import REPO_ROOT
 from tests.vllm.cpu_vllm import generate_in_fresh_process, needs_vllm, vllm_model_config
 
 # Each test runs vLLM (the first also starts the session's engine: ~15 s idle, minutes on a busy
@@ -158,3 +160,24 @@ def test_other_families_generate_as_with_transformers(family, request, scene_ima
     ours = generate_in_fresh_process(vllm_model_config(path), requests)
     assert [(g.text, g.prompt_tokens, g.finish_reason) for g in ours] == [
         (g.text, g.prompt_tokens, g.finish_reason) for g in reference]
+
+
+def test_a_lora_merged_export_generates_as_with_transformers(tmp_path, tiny_qwen_path, scene_images):
+    """The train job's LoRA export (the adapter merged into its base model, by its own merge) is a
+    checkpoint vLLM loads as is: greedy outputs equal the transformers engine's on it, and differ from
+    the base model's (the adapter changed the weights). The merge runs in the main environment,
+    which has PEFT (``SELFREVISION_MAIN_PYTHON``, default ``.venv/bin/python``)."""
+    from selfrevision.engines.transformers_engine import TransformersEngine
+
+    merged = tmp_path / "merged"
+    python = os.environ.get("SELFREVISION_MAIN_PYTHON", str(REPO_ROOT / ".venv" / "bin" / "python"))
+    subprocess.run([python, "tests/support/merged_lora.py", tiny_qwen_path, str(merged)], cwd=REPO_ROOT, check=True,
+                   timeout=300, capture_output=True)
+    requests = varied_requests(scene_images)[:4]
+    with TransformersEngine(vllm_model_config(str(merged), engine="transformers")) as hf:
+        reference = hf.generate(requests)
+    with TransformersEngine(vllm_model_config(tiny_qwen_path, engine="transformers")) as hf:
+        base = hf.generate(requests)
+    ours = generate_in_fresh_process(vllm_model_config(str(merged)), requests)
+    assert [g.text for g in ours] == [g.text for g in reference]
+    assert [g.text for g in reference] != [g.text for g in base]

@@ -42,6 +42,9 @@ SHARD_SCHEMA = pa.schema([
     # When the example's result was made (UNIX seconds; the actor's clock): the report's "examples
     # finished over the run". Null in shards written before the column existed.
     ("finished_at", pa.float64()),
+    # The example's share of its replica's engine-busy time (LoopResult.engine_busy_s); summed over a
+    # run, the time the engines had calls in flight. Null in shards written before the column existed.
+    ("engine_busy_s", pa.float64()),
 ])
 
 

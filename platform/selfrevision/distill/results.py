@@ -89,6 +89,9 @@ class LoopResult:
     p0_parsed: bool | None = None
     final_parsed: bool | None = None
     error: str | None = None
+    # This example's share of the time its replica's engine had a call in flight: each moment is
+    # shared equally by the examples awaiting the engine then, so the shares add up to the busy time.
+    engine_busy_s: float = 0.0
 
     @classmethod
     def failure(cls, example_id: str, request: str, strategy: str, reason: str) -> LoopResult:
@@ -137,6 +140,7 @@ class LoopResult:
             "completion_tokens": self.completion_tokens,
             "wall_time_s": self.wall_time_s,
             "engine_time_s": self.engine_time_s,
+            "engine_busy_s": self.engine_busy_s,
             "p0_parsed": self.p0_parsed,
             "final_parsed": self.final_parsed,
             "flags": json.dumps(self.flags),

@@ -19,7 +19,9 @@ that raises fails the whole run, as it means the engine itself is broken.
 Times per example: ``wall_time_s`` runs from its admission to its last reply, ``engine_time_s``
 is the time its own calls were awaited (the calls of one step overlap, so a step counts once).
 Both include queueing inside the engine behind other examples' calls, and the examples'
-engine times add up to more than the run's wall time whenever examples overlap.
+engine times add up to more than the run's wall time whenever examples overlap. So each example
+also carries ``engine_busy_s``, its share of the time its replica's engine had any call in flight
+(:class:`BusyClock`): the shares add up to that busy time, which a run's wall time bounds.
 
 :class:`ActiveExample` is one example's strategy driven by replies handed to it; the benchmarks'
 reference runners (:mod:`benchmarks.reference_runners`) drive it in their own lock-step way.
@@ -54,6 +56,7 @@ class ActiveExample:
         self.generator = STRATEGIES[cfg.strategy](self.session)
         self.pending: list[Call] = []
         self.result: LoopResult | None = None
+        self.engine_busy_s = 0.0
         self._advance(None)
 
     def _advance(self, replies: list[Reply] | None) -> None:
@@ -64,8 +67,9 @@ class ActiveExample:
         except EngineCallFailed as failure:
             self._finish(None, str(failure))
 
-    def resume(self, replies: list[Reply], engine_time_s: float) -> None:
+    def resume(self, replies: list[Reply], engine_time_s: float, engine_busy_s: float = 0.0) -> None:
         self.session.engine_time_s += engine_time_s
+        self.engine_busy_s += engine_busy_s
         self._advance(replies)
 
     def _finish(self, final, error: str | None) -> None:
@@ -85,10 +89,44 @@ class ActiveExample:
             p0_parsed=s.p0.parsed if s.p0 else None,
             final_parsed=final.parsed if final else None,
             error=error,
+            engine_busy_s=self.engine_busy_s,
         )
 
 
 # --- the asynchronous runner -----------------------------------------------------------------
+
+
+class BusyClock:
+    """The time an engine has at least one call in flight, shared out among the examples awaiting it.
+
+    Each moment is split equally between the examples awaiting the engine then (a virtual clock that
+    advances by ``dt / waiting``), so one example's share is what its awaits accrued, and the shares
+    of all examples add up to the engine's busy time: a run's report compares their sum with its wall
+    time, which the examples' overlapping ``engine_time_s`` cannot be compared with.
+    """
+
+    def __init__(self) -> None:
+        self.waiting = 0
+        self.virtual = 0.0
+        self._last = time.perf_counter()
+
+    def _tick(self) -> None:
+        now = time.perf_counter()
+        if self.waiting:
+            self.virtual += (now - self._last) / self.waiting
+        self._last = now
+
+    def enter(self) -> float:
+        """An example starts awaiting the engine; the mark :meth:`leave` takes."""
+        self._tick()
+        self.waiting += 1
+        return self.virtual
+
+    def leave(self, mark: float) -> float:
+        """The example's await (begun at ``mark``) ended; its share of the busy time meanwhile."""
+        self._tick()
+        self.waiting -= 1
+        return self.virtual - mark
 
 
 class ExampleScheduler:
@@ -109,6 +147,7 @@ class ExampleScheduler:
         self.active = 0  # examples holding a slot now
         self.budget = budget
         self.pricing = pricing
+        self.busy = BusyClock()
         self._slots = asyncio.Semaphore(self.max_active)
 
     async def run(self, example: LoopExample) -> LoopResult | None:
@@ -127,12 +166,15 @@ class ExampleScheduler:
         try:
             item = ActiveExample(example, self.cfg)
             while item.result is None:
-                start = time.perf_counter()
-                if len(item.pending) == 1:  # most steps: awaited directly, no task to schedule
-                    replies = [await self._reply(item.pending[0])]
-                else:
-                    replies = list(await asyncio.gather(*(self._reply(call) for call in item.pending)))
-                item.resume(replies, time.perf_counter() - start)
+                start, mark = time.perf_counter(), self.busy.enter()
+                try:
+                    if len(item.pending) == 1:  # most steps: awaited directly, no task to schedule
+                        replies = [await self._reply(item.pending[0])]
+                    else:
+                        replies = list(await asyncio.gather(*(self._reply(call) for call in item.pending)))
+                finally:
+                    share = self.busy.leave(mark)
+                item.resume(replies, time.perf_counter() - start, share)
             return item.result
         finally:
             self.active -= 1

@@ -116,6 +116,7 @@ class Answer:
     prompt_tokens: int = 0
     completion_tokens: int = 0
     cached_prompt_tokens: int = 0  # of prompt_tokens, those the server's prompt cache served (billed lower)
+    cost_usd: float | None = None  # what the attempts cost at the asker's price (a batch's at the batch price)
     error: str | None = None  # the engine's error, when no attempt got a reply
     parse_error: str | None = None  # why the kept reply did not parse
     cached: bool = False
@@ -298,15 +299,18 @@ class Asker:
             return await self.answer(query, parse)
         if not await self.budget.admit():
             return Answer(query.key, error=BUDGET_EXHAUSTED)
-        answer = await self.answer(query, parse)
-        await self.budget.settle(usage(answer.attempts, answer.prompt_tokens, answer.completion_tokens, cost_usd(
-            self.pricing, answer.prompt_tokens, answer.completion_tokens, answer.cached_prompt_tokens)))
+        # The input that prices the rest goes synchronously: in a batch of its own it would hold every
+        # other query back for a whole batch round (up to 24 h).
+        answer = await self.answer(query, parse, sync=self.batch_stage is not None and await self.budget.pricing())
+        await self.budget.settle(usage(answer.attempts, answer.prompt_tokens, answer.completion_tokens,
+                                       answer.cost_usd))
         return answer
 
-    async def answer(self, query: Query, parse: Parser) -> Answer:
-        """One query's answer, re-asked while its reply does not parse (no cache)."""
+    async def answer(self, query: Query, parse: Parser, sync: bool = False) -> Answer:
+        """One query's answer, re-asked while its reply does not parse (no cache); ``sync``: on the
+        engine's per-request path even for a model in batch mode."""
         asking = self._asking(query)
-        return await self._ask_on(asking, asking.next_attempt(), parse)
+        return await self._ask_on(asking, asking.next_attempt(), parse, sync)
 
     def _asking(self, query: Query) -> _Asking:
         return _Asking(query, Answer(query.key), ParseRetry(self.retries, self.rank))
@@ -315,13 +319,13 @@ class Asker:
         messages = self._messages(query) if messages is None else messages
         return ChatRequest(messages, self._sampling(query.key, attempt), query.guided)
 
-    async def _ask_on(self, asking: _Asking, attempt: int | None, parse: Parser) -> Answer:
+    async def _ask_on(self, asking: _Asking, attempt: int | None, parse: Parser, sync: bool = False) -> Answer:
         """Make ``attempt`` and the query's further attempts, one at a time on the engine's per-request
         path, or, for a model in batch mode, gathered into a batch with the requests asked beside it."""
         messages = self._messages(asking.query) if attempt is not None else []
         while attempt is not None:
             request = self._request(asking.query, attempt, messages)
-            gatherer = self._batch_gatherer(attempt)
+            gatherer = None if sync else self._batch_gatherer(attempt)
             if gatherer is None:
                 generation, batch = await self.engine.generate_async(request), False
             else:
@@ -355,6 +359,10 @@ class Asker:
         answer.prompt_tokens += generation.prompt_tokens
         answer.completion_tokens += generation.completion_tokens
         answer.cached_prompt_tokens += generation.cached_prompt_tokens
+        price = cost_usd(self.pricing, generation.prompt_tokens, generation.completion_tokens,
+                         generation.cached_prompt_tokens, batch)
+        if price is not None:
+            answer.cost_usd = (answer.cost_usd or 0.0) + price
         if generation.finish_reason == "error" or generation.error is not None:
             if tries.kept is None:
                 answer.error = generation.error or "engine error"

@@ -13,6 +13,7 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
+from selfrevision.budget import Admission
 from selfrevision.errors import ConfigError
 from selfrevision.evaluate.cache import RecordCache
 from selfrevision.evaluate.config import ComparisonConfig, DatasetConfig, DistillSource, EvaluateConfig
@@ -82,9 +83,10 @@ def default_comparisons(evalsets: list[EvalSet]) -> list[ComparisonConfig]:
 class PlanResolver:
     """Resolves source references per dataset, once each."""
 
-    def __init__(self, cfg: EvaluateConfig, cache: RecordCache):
+    def __init__(self, cfg: EvaluateConfig, cache: RecordCache, budget: Admission | None = None):
         self.cfg = cfg
         self.cache = cache
+        self.budget = budget  # the job's spending cap, shared with the judge: it admits each plan query too
         # (source reference, dataset) -> its plans; None where the source does not exist
         self.resolved: dict[tuple[str, str], PlanSet | None] = {}
 
@@ -98,7 +100,7 @@ class PlanResolver:
             if isinstance(source, DistillSource):
                 plans = distill_plans(source, evalset)
             else:
-                plans = generated_plans(source, ref, evalset, self.cache)
+                plans = generated_plans(source, ref, evalset, self.cache, self.budget)
             self.resolved[(ref, evalset.name)] = plans
         return self.resolved[(ref, evalset.name)]
 

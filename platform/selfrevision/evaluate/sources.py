@@ -40,6 +40,7 @@ from typing import Any
 import pandas as pd
 from PIL import Image
 
+from selfrevision.budget import Admission
 from selfrevision.config.schema import ModelConfig
 from selfrevision.data.images import ImageError, decode_image, read_image_bytes
 from selfrevision.data.inputs import read_pairs_frame
@@ -356,6 +357,7 @@ def generated_plans(
     name: str,
     evalset: EvalSet,
     cache: RecordCache,
+    budget: Admission | None = None,
 ) -> PlanSet:
     """Plans written by the source's model for every example of ``evalset`` (cached; at most the
     model's ``batch_size`` examples asked at once)."""
@@ -391,6 +393,7 @@ def generated_plans(
         queries[example.key] = Query(key, text, example.image_id, system_prompt=system_prompt)
     asker = Asker.for_model(model, sampling, cache=cache, load_image=evalset.images.load,
                             batch_stage=f"plans-{name}", batch_folder=batch_folder(cache))
+    asker.budget = budget  # the job's cap admits each uncached plan query (a refused one: no plan, asked on rerun)
     try:
         answers = asker.ask(list(queries.values()), _raw_plan if source.plan_text == "raw" else _parsed_plan)
     finally:

@@ -3,7 +3,9 @@
 The metadata is built as ``datasets`` builds it for ``push_to_hub``: a ``DatasetCardData`` filled by
 ``DatasetInfosDict.to_dataset_card_data`` (``dataset_info``: features, splits, sizes) and
 ``MetadataConfigs.to_dataset_card_data`` (``configs``: each split's ``data_files``), plus the license,
-task category, size category and tags. The text below it says what made the data: method and
+task category, size category and tags, and under ``selfrevision`` what the train job needs to
+train on the folder as exported (its format, the prompt's metadata, the W&B artifact name:
+:mod:`selfrevision.train.exported`). The text below it says what made the data: method and
 strategy, model and engine, every prompt with its template id, the rule that chose the rows and the
 split, the distill run's figures and resolved config, the platform's version and commit.
 """
@@ -21,6 +23,8 @@ from huggingface_hub import DatasetCard, DatasetCardData
 from selfrevision.export.config import ExportConfig
 from selfrevision.export.provenance import RunProvenance, platform_version
 from selfrevision.export.rows import ExportPlan
+from selfrevision.tracking import export_artifact_name
+from selfrevision.train.exported import CARD_KEY
 
 SIZE_CATEGORIES = ((1_000, "n<1K"), (10_000, "1K<n<10K"), (100_000, "10K<n<100K"), (1_000_000, "100K<n<1M"),
                    (10_000_000, "1M<n<10M"), (100_000_000, "10M<n<100M"))
@@ -41,8 +45,9 @@ def size_category(n: int) -> str:
     return next((name for bound, name in SIZE_CATEGORIES if n < bound), "n>100M")
 
 
-def card_data(features: Features, totals: dict[str, dict[str, int]], license_id: str, fmt: str) -> DatasetCardData:
-    """The YAML metadata, as ``datasets`` writes it for a pushed dataset."""
+def card_data(features: Features, totals: dict[str, dict[str, int]], license_id: str, fmt: str,
+              origin: dict[str, Any]) -> DatasetCardData:
+    """The YAML metadata, as ``datasets`` writes it for a pushed dataset, and ``origin`` under :data:`CARD_KEY`."""
     splits = SplitDict()
     for split, figures in totals.items():
         splits.add(SplitInfo(name=split, num_bytes=figures["num_bytes"], num_examples=figures["examples"]))
@@ -52,7 +57,7 @@ def card_data(features: Features, totals: dict[str, dict[str, int]], license_id:
                        dataset_size=dataset)
     data = DatasetCardData(license=license_id, task_categories=["image-text-to-text"],
                            size_categories=[size_category(sum(f["examples"] for f in totals.values()))],
-                           tags=["robotics", "planning", "synthetic", "selfrevision", fmt])
+                           tags=["robotics", "planning", "synthetic", "selfrevision", fmt], **{CARD_KEY: origin})
     DatasetInfosDict({"default": info}).to_dataset_card_data(data)
     MetadataConfigs({"default": {"data_files": [{"split": s, "path": f"data/{s}-*"} for s in totals]}}
                     ).to_dataset_card_data(data)
@@ -112,7 +117,9 @@ def _run_figures(plan: ExportPlan, run: RunProvenance) -> list[str]:
 
 def render_card(cfg: ExportConfig, plan: ExportPlan, run: RunProvenance, features: Features,
                 totals: dict[str, dict[str, int]]) -> DatasetCard:
-    data = card_data(features, totals, cfg.license, cfg.format)
+    origin = {"format": cfg.format, "prompt": plan.spec.metadata(), "model": plan.model, "source": plan.shards,
+              "wandb_artifact": export_artifact_name(cfg.run_name)}
+    data = card_data(features, totals, cfg.license, cfg.format, origin)
     title = f"SelfReVision {cfg.format} data distilled from {plan.model}"
     body = [f"# {title}", "", FORMAT_TEXT[cfg.format], "", "| split | examples |", "|---|---|",
             *[f"| {split} | {figures['examples']} |" for split, figures in totals.items()], "",

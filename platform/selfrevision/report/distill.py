@@ -9,7 +9,8 @@ columns a card or a chart needs), so a 160K-example run costs what its largest s
   (thumbnails read) only for the rows that are still in the sample at the end.
 
 Engine time per stage is not in the trace (a step records tokens, not time), so the engine-time
-chart is per model: time inside engine calls against the examples' wall time.
+chart is per model: the run's wall time against the time its engines had a call in flight (the
+examples' ``engine_busy_s`` shares summed; see :class:`~selfrevision.distill.runner.BusyClock`).
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from selfrevision.report.rundir import RunDir
 
 # The columns of the distill job's shards a card or a chart uses.
 COLUMNS = shard_columns("example_id", "model", "image_path", "image_bytes", "request", "p0", "final_plan",
-                        *STATS_COLUMNS, "trace", "finished_at")
+                        *STATS_COLUMNS, "trace", "finished_at", "engine_busy_s")
 
 
 def _reason(error: str | None) -> str:
@@ -58,12 +59,18 @@ class ModelStats:
     finish_times: list[tuple[float, int]] = field(default_factory=list)
     # role -> calls whose reply did not parse (a verify without yes/no, a p0 without plan structure)
     unparsed: Counter = field(default_factory=Counter)
+    # the shares of their engine's busy time of the examples this start of the run finished (those
+    # since ``since``), summed; None: no such example, or shards from before the column
+    engine_busy_s: float | None = None
+    since: float | None = None
 
     def add(self, row: dict[str, Any], steps: list[dict[str, Any]]) -> None:
         self.totals.add_row(row, steps)
         self.unparsed.update(stage_role(s.get("stage") or "?") for s in steps if s.get("parse_ok") is False)
         if row.get("finished_at") is not None:
             self.finish_times.append((row["finished_at"], 1))
+        if row.get("engine_busy_s") is not None and (row.get("finished_at") or 0.0) >= (self.since or 0.0):
+            self.engine_busy_s = (self.engine_busy_s or 0.0) + row["engine_busy_s"]
 
 
 def _verdict_badge(step: dict[str, Any]) -> str:
@@ -157,16 +164,17 @@ def _throughput(times: list[tuple[float, int]]) -> list[tuple[float, float]]:
     return points
 
 
-def _model_sections(name: str, stats: ModelStats, summary: dict[str, Any] | None) -> str:
+def _model_sections(name: str, stats: ModelStats, summary: dict[str, Any] | None, wall: float | None) -> str:
+    """``wall``: this start's wall time, to which its examples' engine-busy shares compare."""
     totals = stats.totals
     rounds = {f"{r} round{'s' if r != 1 else ''}": n for r, n in sorted(totals.improved_rounds.items())}
     rounds["not improved"] = totals.not_improved_rounds.total()
     calls = {str(k): n for k, n in sorted(totals.ok_calls.items())}
     tokens = {r: totals.role_prompt_tokens[r] + totals.role_completion_tokens[r] for r in totals.role_calls}
-    # Per example, not summed: examples overlap, so their summed times say nothing about the run's.
-    mean = max(totals.done, 1)
-    time_split = {"inside engine calls": totals.engine_time_s / mean,
-                  "the rest of its wall time": max(totals.wall_time_s - totals.engine_time_s, 0.0) / mean}
+    # The run's wall time against its engines' busy time, never the examples' summed times: examples
+    # overlap, so those add up to many times the run's.
+    time_split = {"this start's wall time": wall or 0.0,
+                  "engines busy (a call in flight), summed over replicas": stats.engine_busy_s or 0.0}
     errors = Counter()
     for reason, n in totals.error_reasons.most_common():
         errors[_reason(reason)] += n
@@ -184,8 +192,9 @@ def _model_sections(name: str, stats: ModelStats, summary: dict[str, Any] | None
         page.chart("examples by outcome (improved: by rounds run)", page.bar_chart(rounds)),
         page.chart("calls per example (examples without error)", page.bar_chart(calls, colour=page.PALETTE[2])),
         page.chart("tokens by role (prompt + completion)", page.bar_chart(tokens, colour=page.PALETTE[1])),
-        page.chart("an example's time, s (mean over examples)",
-                   page.bar_chart(time_split, colour=page.PALETTE[4], unit=" s")),
+        page.chart("this start's time, s", page.bar_chart(time_split, colour=page.PALETTE[4], unit=" s")
+                   if wall is not None and stats.engine_busy_s is not None
+                   else "<p class=note>no wall time or engine busy time recorded for this run</p>"),
         page.chart("examples finished over the run",
                    page.line_chart({name: _throughput(stats.finish_times)}, x_label="minutes since the first finished",
                                    y_label="examples")),
@@ -203,7 +212,7 @@ def build(run: RunDir, summary: dict[str, Any], cards_per_group: int = page.DEFA
     sample = page.Sample(cards_per_group)
     sections = []
     for name in names:
-        stats = ModelStats()
+        stats = ModelStats(since=summary.get("started_at"))
         shards = list_shards(run.uri(name, "shards"))
         infos = run.fs.get_file_info(shards) if shards else []
         for path, info in zip(shards, infos, strict=True):
@@ -218,7 +227,8 @@ def build(run: RunDir, summary: dict[str, Any], cards_per_group: int = page.DEFA
                 sample.offer((name, _outcome(row), _reason(row["error"])), row["example_id"],
                              lambda row=row, steps=steps: _sampled(row, steps))
             del table
-        sections.append(_model_sections(name, stats, models.get(name) or run.json(name, "summary.json")))
+        sections.append(_model_sections(name, stats, models.get(name) or run.json(name, "summary.json"),
+                                        summary.get("wall_time_s")))
     chosen = [row_steps for _, row_steps in sample.items()]
     note = (f"At most {cards_per_group} cards per model, outcome and error reason: a uniform sample "
             "(smallest hash of the example id), the same on every rebuild.")

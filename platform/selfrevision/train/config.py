@@ -199,7 +199,9 @@ class DpoSettings(StrictModel):
 
 
 class TrainConfig(JobConfig):
-    """``conf/train.yaml``: ``input`` is a distill run folder (or its ``<model>/shards`` folder)."""
+    """``conf/train.yaml``: ``input`` is a distill run folder (or its ``<model>/shards`` folder), or a
+    folder ``jobs/export.py`` wrote (format=sft for method=sft, preference for method=dpo), trained on
+    with the splits and the prompt text it was exported with."""
 
     method: Literal["sft", "dpo"] = "sft"
     """sft: supervised fine-tuning on the final plans (the paper). dpo: preference optimisation on the

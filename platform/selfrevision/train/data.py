@@ -35,6 +35,7 @@ from selfrevision.io import list_shards, read_shards, shard_schema
 from selfrevision.io.filesystems import join_uri
 from selfrevision.prompts import PromptTemplate, get_prompt, system_prompt_text
 from selfrevision.train.config import TrainConfig, TrainDataConfig
+from selfrevision.train.exported import export_origin, read_export
 
 IGNORE_INDEX = -100
 # The distill shard columns examples are built from, and those without which a shard is no distill output.
@@ -224,14 +225,29 @@ def to_example(row: dict, spec: PromptSpec, image_root: str | None, pairs: bool 
 class Splits:
     train: list[dict[str, Any]]
     dev: list[dict[str, Any]]
-    shards: str
+    shards: str  # the distill shard folder, or the export folder, read
     spec: PromptSpec
     counts: dict[str, int] = field(default_factory=dict)
+    artifact: str | None = None  # the W&B dataset artifact read (None: the shard folder's own name)
+
+
+def exported_splits(cfg: TrainConfig, origin: dict[str, Any]) -> Splits:
+    """An export folder's splits as exported (:mod:`selfrevision.train.exported`), with its prompt's metadata."""
+    exported = read_export(cfg.input, origin, cfg.method, cfg.data.dev_size)
+    prompt = origin["prompt"]
+    spec = PromptSpec(prompt["prompt_format"], prompt["system_prompt"], prompt["prompt_id"], prompt["wrap_plan_tags"])
+    n = len(exported.train) + len(exported.dev)
+    return Splits(exported.train, exported.dev, exported.folder, spec,
+                  {"rows": n, "usable": n, "train": len(exported.train), "dev": len(exported.dev)},
+                  artifact=origin.get("wandb_artifact"))
 
 
 def load_splits(cfg: TrainConfig) -> Splits:
     """Read the distill shards, keep rows by ``data.keep`` (method=dpo: the improved pairs) and split off
-    the dev set."""
+    the dev set; an export folder's splits are taken as exported."""
+    origin = export_origin(cfg.input)
+    if origin is not None:
+        return exported_splits(cfg, origin)
     data = cfg.data
     spec = prompt_spec(data)
     shards = resolve_shards(cfg.input, data.source_model or cfg.model.name)

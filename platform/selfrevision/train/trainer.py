@@ -311,7 +311,7 @@ def train_loop_per_worker(config: dict[str, Any]) -> dict[str, Any]:
         if rank == 0:
             tracker = stack.enter_context(wandb_run(cfg.wandb, config["run_dir"], config["trial"], config["wandb_id"],
                                                     {**cfg.model_dump(mode="json"), **metadata}))
-            tracker.use_dataset(splits.shards)
+            tracker.use_dataset(splits.shards, splits.artifact)
         progress = ProgressCallback(tracker)
         # Order matters on save: metadata into the folder, upload it, then drop the local copy.
         callbacks = [MetadataCallback(metadata), RayTrainReportCallback(), DropLocalCheckpoint(), progress]
