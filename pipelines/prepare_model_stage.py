@@ -22,8 +22,8 @@ from PIL import Image
 
 from pipelines.actor_pool import EngineFactory
 from selfrevision.budget import BUDGET_EXHAUSTED, SharedBudget, usage
-from selfrevision.config.schema import ModelConfig
-from selfrevision.cost import batched, cost_usd, pricing_of
+from selfrevision.config.schema import ModelConfig, Pricing
+from selfrevision.cost import batched, pricing_of
 from selfrevision.engines import Engine, SamplingParams, build_engine, gather_or_cancel
 from selfrevision.engines.asker import Answer, Asker, Query
 from selfrevision.engines.base import Guided
@@ -36,17 +36,17 @@ from selfrevision.prepare.records import ERROR, FILTERED, KEPT, PENDING, decide,
 from selfrevision.prompts import ParseResult, PromptTemplate, get_prompt
 from selfrevision.prompts.schemas import filter_schema, goals_schema
 
-_COLUMNS = {"filter": "filter", "goals": "goal"}
 
-
-def stage_asker(engine: Engine, cfg: CallConfig, seed: int, **batch: str | None) -> Asker:
+def stage_asker(engine: Engine, cfg: CallConfig, seed: int, pricing: Pricing | None = None,
+                **batch: str | None) -> Asker:
     """How a model stage asks about an image: ``cfg``'s sampling, retries, seeding and image
-    position; a failed request is asked again too, since here it would decide the image's row.
+    position, each answer priced at the model's ``pricing``; a failed request is asked again too,
+    since here it would decide the image's row.
     ``batch``: the asker's ``batch_stage`` and ``batch_folder`` for a model in ``openai.mode: batch``,
     whose replica's images of a batch then go as one Batch API job (recorded in the run folder)."""
     return Asker(engine, SamplingParams(cfg.temperature, cfg.top_p, cfg.max_tokens), retries=cfg.retries,
                  retry_temperature=cfg.retry_temperature, seed=seed if cfg.send_seed else None,
-                 retry_errors=True, image_last=cfg.image_position == "last", **batch)
+                 retry_errors=True, image_last=cfg.image_position == "last", pricing=pricing, **batch)
 
 
 class ModelStage:
@@ -71,7 +71,7 @@ class ModelStage:
         self.filter_prompt = get_prompt(self.filter.prompt)
         self.goal_prompt = get_prompt(self.goals.prompt)
         self.engine = (engine_factory or build_engine)(replica_share(self.model))  # its share of the rate limits
-        self.askers = {step: stage_asker(self.engine, getattr(self, step), seed, **(
+        self.askers = {step: stage_asker(self.engine, getattr(self, step), seed, pricing_of(self.model), **(
             {"batch_stage": f"{self.model.name}-{step}", "batch_folder": batch_folder} if batched(self.model) else {}))
             for step in ("filter", "goals")}
         # structured: true -> a step's replies are constrained to the JSON its parser reads
@@ -97,22 +97,22 @@ class ModelStage:
             return
         # The image that prices the rest goes synchronously (see Asker._within_budget).
         sync = self.admits and batched(self.model) and await self.budget.pricing()
-        await self.process(row, sync)
-        cols = [_COLUMNS[step] for step in self.steps]
-        calls, prompt, completion = (sum(row[f"{c}_{k}"] or 0 for c in cols)
-                                     for k in ("attempts", "prompt_tokens", "completion_tokens"))
-        used = usage(calls, prompt, completion,
-                     cost_usd(pricing_of(self.model), prompt, completion, batch=batched(self.model) and not sync))
+        answers = await self.process(row, sync)
+        costs = [a.cost_usd for a in answers if a.cost_usd is not None]  # each at its own (batch or sync) price
+        used = usage(sum(a.attempts for a in answers), sum(a.prompt_tokens for a in answers),
+                     sum(a.completion_tokens for a in answers), sum(costs) if costs else None)
         await (self.budget.settle if self.admits else self.budget.charge)(used)
 
-    async def process(self, row: dict, sync: bool = False) -> None:
+    async def process(self, row: dict, sync: bool = False) -> list[Answer]:
         """Run this model's steps on one pending image (decoded once for all of them); ``sync``: every call
-        on the engine's per-request path, even in Batch API mode."""
+        on the engine's per-request path, even in Batch API mode. The steps' answers."""
         image = open_model_image(row["model_image"])
+        answers = []
         if "filter" in self.steps:
-            await self.run_filter(row, image, sync)
+            answers.append(await self.run_filter(row, image, sync))
         if "goals" in self.steps and row["status"] == PENDING:
-            await self.run_goals(row, image, sync)
+            answers.append(await self.run_goals(row, image, sync))
+        return answers
 
     async def _ask(self, row: dict, image: Image.Image, stage: str, prefix: str, prompt: PromptTemplate,
                    parse: Callable[[str], ParseResult], sync: bool) -> Answer:
@@ -132,7 +132,7 @@ class ModelStage:
         })
         return outcome
 
-    async def run_filter(self, row: dict, image: Image.Image, sync: bool = False) -> None:
+    async def run_filter(self, row: dict, image: Image.Image, sync: bool = False) -> Answer:
         keep_if = self.filter.keep_if
         parse, keep = READERS[self.filter.parsing]
         outcome = await self._ask(row, image, "filter", "filter", self.filter_prompt,
@@ -151,8 +151,9 @@ class ModelStage:
             decide(row, FILTERED, "filter", ["filter_invalid_reply"])
         else:  # keep: on to goal generation, with the reason noted
             row["reasons"] = [*row["reasons"], "filter_invalid_reply"]
+        return outcome
 
-    async def run_goals(self, row: dict, image: Image.Image, sync: bool = False) -> None:
+    async def run_goals(self, row: dict, image: Image.Image, sync: bool = False) -> Answer:
         n = self.goals.requests_per_image
         outcome = await self._ask(row, image, "goals", "goal", self.goal_prompt, lambda text: parse_goals(text, n),
                                   sync)
@@ -172,3 +173,4 @@ class ModelStage:
         else:
             reason = "engine_error" if outcome.error else "goals_invalid_reply"
             decide(row, ERROR, "goals", [reason], outcome.error or outcome.parse_error)
+        return outcome

@@ -127,11 +127,13 @@ def test_the_first_prepare_model_stage_leaves_a_refused_image_pending_and_a_late
     budget = Budget(max_cost_usd=1e-9)
     stage = stage_module.ModelStage(model, ["goals"], FilterConfig().model_dump(), GoalsConfig().model_dump(), 0,
                                     engine_factory=lambda m: engine, budget=budget, admits=True)
-    calls = []
+    calls, answers = [], []
 
-    async def process(row, sync=False):
+    async def process(row, sync=False):  # one call through the stage's own asker, priced at the model's price
         calls.append(row["image_id"])
-        row.update(goal_attempts=1, goal_prompt_tokens=10, goal_completion_tokens=5)
+        answers.append(await stage.askers["goals"].answer(Query(row["image_id"], "Name three goals."),
+                                                          lambda t: ParseResult(t, True, "raw"), sync))
+        return answers[-1:]
 
     monkeypatch.setattr(stage, "process", process)
     rows = [{"image_id": f"i{i}", "status": "pending", "reasons": []} for i in range(3)]
@@ -142,7 +144,9 @@ def test_the_first_prepare_model_stage_leaves_a_refused_image_pending_and_a_late
 
     asyncio.run(main())
     assert calls == ["i0"] and [r["reasons"] for r in rows[1:]] == [[BUDGET_EXHAUSTED]] * 2
-    assert budget.spent == pytest.approx(15 / 1e6)
+    [answer] = answers
+    assert answer.prompt_tokens > 0 and budget.spent == pytest.approx(
+        (answer.prompt_tokens + answer.completion_tokens) / 1e6)  # PRICE: a dollar per million tokens
     later = stage_module.ModelStage(model, ["goals"], FilterConfig().model_dump(), GoalsConfig().model_dump(), 0,
                                     engine_factory=lambda m: engine, budget=budget, admits=False)
     seen = []

@@ -119,9 +119,10 @@ def output_store(kind: str, tmp_path: Path) -> Iterator[tuple[str, dict[str, str
     if kind == "local":
         yield str(tmp_path), {}
         return
-    from tests.support.object_store import environment, s3_endpoint
+    from selfrevision.environment import scoped_environ
+    from tests.support.object_store import s3_endpoint
 
-    with s3_endpoint("runs") as env, environment(env):
+    with s3_endpoint("runs") as env, scoped_environ(env):
         yield "s3://runs/distill", env
 
 

@@ -27,6 +27,7 @@ from selfrevision.paths import REPO_ROOT
 from selfrevision.prompts import parse_plan
 from selfrevision.runtime import run_job
 from selfrevision.train.data import load_splits
+from tests.test_lineage import artifact_records, wandb_dirs  # noqa: F401 (wandb_dirs: W&B's folders in tmp_path)
 from tests.test_train_data import distill_rows, train_config, write_distill_run
 
 MODEL = "tiny-qwen2.5-vl"
@@ -237,15 +238,14 @@ def test_the_train_job_trains_on_an_export_as_on_its_run(tmp_path, method, fmt):
     other = "dpo" if method == "sft" else "sft"
     with pytest.raises(ConfigError, match=f"a {fmt} export; method={other} trains on"):
         load_splits(train_config(f"input={folder}", f"method={other}"))
+    with pytest.raises(ConfigError, match="limit=3: input .* is an export, trained on as exported"):
+        load_splits(train_config(f"input={folder}", f"method={method}", "limit=3"))
 
 
-def test_the_export_is_the_dataset_artifact_train_uses(tmp_path, monkeypatch):
+def test_the_export_is_the_dataset_artifact_train_uses(tmp_path):
     from selfrevision.config.schema import WandbConfig
     from selfrevision.tracking import Tracker
-    from tests.test_lineage import artifact_records
 
-    for key in ("WANDB_DATA_DIR", "WANDB_CACHE_DIR", "WANDB_ARTIFACT_DIR", "WANDB_CONFIG_DIR"):
-        monkeypatch.setenv(key, str(tmp_path / "wandb-home" / key.lower()))
     folder = export(tmp_path, write_distill_run(tmp_path / "run"), "data.dev_size=2", "wandb.mode=offline",
                     name="shared")
     splits = load_splits(train_config(f"input={folder}", "data.dev_size=1"))

@@ -38,13 +38,14 @@ import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 import pytest
 
+from selfrevision.environment import scoped_environ
 from selfrevision.io import ShardWriter, list_shards, read_shards
 from selfrevision.io.faults import PAUSE_DIR_ENV, PAUSE_ENV, disarm, paused_pids
 from tests.fakes.openai_server import FakeOpenAIServer
 from tests.fixtures import prepare_data
 from tests.fixtures.prepare_replies import PaperFormatServer
 from tests.support.flaky_proxy import flaky_proxy
-from tests.support.object_store import environment, s3_endpoint
+from tests.support.object_store import s3_endpoint
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL = "tiny-qwen2.5-vl"
@@ -355,7 +356,7 @@ def test_an_object_store_refusing_one_request_in_ten(tmp_path, tiny_qwen_path):
         with distill(tmp_path / "logs-2", "s3://runs/out", "flaky", n, env=flaky) as job:
             assert job.finish() == 0, job.stderr()[-4000:]
         assert proxy.refused > refused_first, "the store refused none of the second run's requests"
-        with environment(store):  # checked straight against the store, not through the proxy
+        with scoped_environ(store):  # checked straight against the store, not through the proxy
             assert_exactly_once("s3://runs/out/flaky/tiny-qwen2.5-vl/shards", n)
             from selfrevision.io.filesystems import resolve_filesystem
 

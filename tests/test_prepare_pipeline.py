@@ -285,9 +285,10 @@ def test_benchmark_suite_at_a_tiny_scale(ray_local):
 
 @pytest.mark.timeout(240)
 def test_an_object_store_output_dir_holds_the_run_and_resumes(ray_local, places, tmp_path):
-    from tests.support.object_store import environment, s3_endpoint
+    from selfrevision.environment import scoped_environ
+    from tests.support.object_store import s3_endpoint
 
-    with s3_endpoint("runs") as env, environment(env), FakeOpenAIServer(responder=PaperFormatServer()) as server:
+    with s3_endpoint("runs") as env, scoped_environ(env), FakeOpenAIServer(responder=PaperFormatServer()) as server:
         args = ["output_dir=s3://runs/prepare", "run_name=r", "wandb.mode=disabled", "progress=false",
                 f"input={places}", f"models.0.openai.base_url={server.base_url}", "filter.retries=1",
                 "goals.retries=1"]

@@ -11,8 +11,6 @@ import contextlib
 import socket
 from collections.abc import Iterator
 
-from selfrevision.environment import scoped_environ
-
 
 def _free_port() -> int:
     with socket.socket() as sock:
@@ -38,6 +36,3 @@ def s3_endpoint(bucket: str = "runs") -> Iterator[dict[str, str]]:
     finally:
         server.stop()
 
-
-# ``env`` set in this process's environment for the duration (for jobs run in-process).
-environment = scoped_environ

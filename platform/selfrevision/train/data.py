@@ -233,13 +233,10 @@ class Splits:
 
 def exported_splits(cfg: TrainConfig, origin: dict[str, Any]) -> Splits:
     """An export folder's splits as exported (:mod:`selfrevision.train.exported`), with its prompt's metadata."""
-    exported = read_export(cfg.input, origin, cfg.method, cfg.data.dev_size)
-    prompt = origin["prompt"]
-    spec = PromptSpec(prompt["prompt_format"], prompt["system_prompt"], prompt["prompt_id"], prompt["wrap_plan_tags"])
-    n = len(exported.train) + len(exported.dev)
-    return Splits(exported.train, exported.dev, exported.folder, spec,
-                  {"rows": n, "usable": n, "train": len(exported.train), "dev": len(exported.dev)},
-                  artifact=origin.get("wandb_artifact"))
+    train, dev = read_export(cfg.input, origin, cfg.method, cfg.data.dev_size, cfg.limit)
+    n = len(train) + len(dev)
+    return Splits(train, dev, str(Path(cfg.input).resolve()), PromptSpec(**origin["prompt"]),
+                  {"rows": n, "usable": n, "train": len(train), "dev": len(dev)}, artifact=origin.get("wandb_artifact"))
 
 
 def load_splits(cfg: TrainConfig) -> Splits:

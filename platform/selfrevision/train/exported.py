@@ -3,16 +3,16 @@
 A folder whose dataset card (``README.md``) carries the :data:`CARD_KEY` metadata the export writes
 is read with ``datasets.load_dataset``: ``sft`` records train ``method=sft``, ``preference`` records
 ``method=dpo``. The rows, the splits and the prompt text are the export's own (it applied the train
-job's data rules when it was made), so ``data.keep``, ``data.dev_*`` and ``limit`` do not select
-again; the prompt metadata saved with each checkpoint is the one the export recorded, so the
-evaluate job asks a checkpoint in the words its data was written in. A record becomes the flat
-example the distill path builds (:func:`selfrevision.train.data.to_example`): the system and user
-texts, the completion, ``rejected`` for a pair, the image's bytes.
+job's data rules when it was made), so ``data.keep`` and ``data.dev_*`` do not select again
+(and ``limit``, which would, is refused); the prompt metadata saved with each checkpoint is the one
+the export recorded, so the evaluate job asks a checkpoint in the words its data was written in.
+A record becomes the flat example the distill path builds
+(:func:`selfrevision.train.data.to_example`): the system and user texts, the completion,
+``rejected`` for a pair, the image's bytes.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -22,14 +22,6 @@ from selfrevision.errors import ConfigError
 
 CARD_KEY = "selfrevision"  # the dataset card's metadata section the export writes
 FORMAT_OF_METHOD = {"sft": "sft", "dpo": "preference"}
-
-
-@dataclass
-class ExportedSplits:
-    train: list[dict[str, Any]]
-    dev: list[dict[str, Any]]
-    folder: str
-    origin: dict[str, Any]  # the card's CARD_KEY section: format, prompt, model, source, wandb_artifact
 
 
 def export_origin(uri: str | None) -> dict[str, Any] | None:
@@ -46,7 +38,7 @@ def _text(message: dict[str, Any]) -> str:
     return "".join(part["text"] for part in message["content"] if part["type"] == "text")
 
 
-def to_example(record: dict[str, Any], fmt: str) -> dict[str, Any]:
+def record_example(record: dict[str, Any], fmt: str) -> dict[str, Any]:
     """One exported record as a flat training example."""
     turns, completion = ((record["prompt"], record["chosen"][-1]) if fmt == "preference"
                          else (record["messages"][:-1], record["messages"][-1]))
@@ -58,20 +50,24 @@ def to_example(record: dict[str, Any], fmt: str) -> dict[str, Any]:
     return example
 
 
-def read_export(folder: str, origin: dict[str, Any], method: str, dev_size: int) -> ExportedSplits:
-    """The export's train and dev splits as examples, checked against ``method`` and ``data.dev_size``."""
+def read_export(folder: str, origin: dict[str, Any], method: str, dev_size: int,
+                limit: int | None) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """The export's train and dev examples, checked against ``method``, ``data.dev_size`` and ``limit``."""
     import datasets
 
     fmt, wanted = origin.get("format"), FORMAT_OF_METHOD[method]
     if fmt != wanted:
         raise ConfigError(f"input {folder!r}: a {fmt} export; method={method} trains on a {wanted} export "
                           f"(jobs/export.py format={wanted})")
+    if limit is not None:
+        raise ConfigError(f"limit={limit}: input {folder!r} is an export, trained on as exported; give limit= "
+                          "to the export job instead")
     loaded = datasets.load_dataset(folder)
     if "train" not in loaded:
         raise ConfigError(f"input {folder!r}: the export has no train split")
     if dev_size and "dev" not in loaded:
         raise ConfigError(f"input {folder!r}: the export has no dev split; set data.dev_size=0 to train without one")
     undecoded = datasets.List(datasets.Image(decode=False))
-    splits = {name: [to_example(r, fmt) for r in loaded[name].cast_column("images", undecoded)]
-              for name in ("train", "dev") if name in loaded}
-    return ExportedSplits(splits["train"], splits.get("dev", []), str(Path(folder).resolve()), origin)
+    train, dev = ([record_example(r, fmt) for r in loaded[name].cast_column("images", undecoded)]
+                  if name in loaded else [] for name in ("train", "dev"))
+    return train, dev
