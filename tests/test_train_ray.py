@@ -27,13 +27,13 @@ from test_train_data import COLOURS, write_distill_run
 from pipelines.train_job import run_train
 from selfrevision.config import ModelConfig, load_config
 from selfrevision.engines import ChatRequest, SamplingParams, build_engine, image_part, user_message
+from selfrevision.environment import scoped_environ
 from selfrevision.io.faults import PAUSE_DIR_ENV, PAUSE_ENV, arm, disarm, paused_pids
 from selfrevision.paths import REPO_ROOT, conf_dir
 from selfrevision.runtime import run_job, start_local_ray
 from selfrevision.train.config import TrainConfig
 from selfrevision.train.records import read_metadata
 from tests.support.jobs import run_job_process
-from tests.support.object_store import environment
 from tests.support.wandb_records import records
 
 pytestmark = pytest.mark.slow
@@ -56,7 +56,7 @@ def ray_local(tmp_path_factory):
 
     pauses = tmp_path_factory.mktemp("pauses")
     disarm(pauses, "checkpoint")
-    with environment({PAUSE_ENV: "checkpoint", PAUSE_DIR_ENV: str(pauses)}):  # the raylet's, so its workers'
+    with scoped_environ({PAUSE_ENV: "checkpoint", PAUSE_DIR_ENV: str(pauses)}):  # the raylet's, so its workers'
         start_local_ray(2)
     yield pauses
     ray.shutdown()
