@@ -238,6 +238,8 @@ def compare_loops(engine: Engine, items: Sequence[LoopExample], cfg: LoopConfig,
         figures["engine_steps"] = {
             "whole": steps["whole"][-1], "steady": steps["steady"][-1],
             "platform_busy_s": [s["busy_s"] for s in steps["whole"]],
+            # Between steps: vLLM rendering and entering the requests (its image processing among it).
+            "platform_adding_s": [s["adding_s"] for s in steps["whole"]],
             # The platform's wall time can never drop below the engine's own time in its steps:
             # however it is scheduled, this loop on this engine stays under this ratio.
             "ratio_ceiling": round(timings["reference"]["median_s"] / busy, 3),

@@ -18,7 +18,8 @@ lanes (64 at ``scale=1``):
 - ``loop_vllm``: the loop on vLLM on CPU, the platform against Ray Data LLM's
   ``vLLMEngineProcessorConfig`` chain on the same tiny checkpoint, greedy, in the vLLM
   environment (:mod:`benchmarks.peers_vllm`), plus the distill suite's vLLM figures (the platform
-  against the reference style, and the ceiling vLLM's own step time sets).
+  against the reference style, the ceiling vLLM's own step time sets and where the platform's time
+  went beside vLLM's steps).
 
 Ray Data LLM's HTTP stage sends one batch's requests one after another: ``HttpRequestUDF``
 creates them first but awaits each before sending the next (aiohttp's ``session.post`` only sends
@@ -89,6 +90,8 @@ MODEL = "delayed"
 # The filter keeps 4 images in 5 (chosen by the request body, so both contenders keep the same).
 FILTER_REJECT = '{"blurry": "ok", "darkness": "ok", "zoomed-in": "zoomed-in", "far-out": "ok", "decision": "filter"}'
 FILTER_REPLIES = (FILTER_KEEP,) * 4 + (FILTER_REJECT,)
+# The suite's parts, in the order they run (``python jobs/benchmark.py peers.loop_vllm`` runs one).
+PARTS = ("single_shot", "loop", "loop_vllm")
 TARGETS = {"single_shot": 1.0, "loop": 2.0, "loop_vllm": 2.0, "ceiling_share": 0.95}
 # Ray Data LLM's pre/postprocess tasks: small, so they never wait for a core the actors hold.
 MAP_ARGS = {"num_cpus": 0.25}
@@ -418,17 +421,19 @@ def loop(lanes: int, n_examples: int, reps: int, work: Path) -> dict[str, Any]:
 # --------------------------------------------------------------------------- the suite
 
 def targets(report: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    """Each target with its figure and whether it is met (``None``: not measured here)."""
-    vllm = report["loop_vllm"]
-    share = vllm.get("ceiling_share")
-    figures = {"single_shot": report["single_shot"]["ratio"], "loop": report["loop"]["ratio"],
-               "loop_vllm": vllm.get("ratio"), "ceiling_share": share}
+    """Each target with its figure and whether it is met (``None``: not measured in this report)."""
+    vllm = report.get("loop_vllm", {})
+    figures = {"single_shot": report.get("single_shot", {}).get("ratio"), "loop": report.get("loop", {}).get("ratio"),
+               "loop_vllm": vllm.get("ratio"), "ceiling_share": vllm.get("ceiling_share")}
     return {name: {"target": goal, "value": figures[name],
                    "met": None if figures[name] is None else bool(figures[name] >= goal)}
             for name, goal in TARGETS.items()}
 
 
-def run(scale: float = 1.0, reps: int = 3) -> dict[str, Any]:
+def run(scale: float = 1.0, reps: int = 3, parts: tuple[str, ...] = PARTS,
+        save: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    """The ``parts`` named (all by default), in order; ``save`` gets the report after each part, so
+    a long run keeps the parts it finished (a full-scale loop chain takes most of an hour)."""
     import ray
 
     from benchmarks import peers_vllm
@@ -437,24 +442,32 @@ def run(scale: float = 1.0, reps: int = 3) -> dict[str, Any]:
     lanes = max(2, round(LANES * min(scale, 1.0)))
     n_images, n_examples = max(2 * lanes, round(IMAGES * scale)), max(2 * lanes, round(EXAMPLES * scale))
     load_before = os.getloadavg()
-    owns_ray = not ray.is_initialized()
-    if owns_ray:
-        start_local_ray(None, log_to_driver=False)
-    ray.data.DataContext.get_current().enable_progress_bars = False
-    try:
-        with tempfile.TemporaryDirectory(prefix="peers-") as tmp:
-            report: dict[str, Any] = {
-                "server": {"median_s": MEDIAN_S, "sigma": SIGMA, "cap_s": CAP_S},
-                "single_shot": single_shot(lanes, n_images, reps, Path(tmp) / "single"),
-                "loop": loop(lanes, n_examples, reps, Path(tmp) / "loop"),
-            }
-    finally:
+    report: dict[str, Any] = {"server": {"median_s": MEDIAN_S, "sigma": SIGMA, "cap_s": CAP_S}, "reps": reps,
+                              "machine": machine_info()}
+
+    def finished(part: str, figures: dict[str, Any]) -> None:
+        report[part] = figures
+        report["targets"] = targets(report)
+        report["load_average"] = {"start": [round(x, 2) for x in load_before],
+                                  "end": [round(x, 2) for x in os.getloadavg()]}
+        if save is not None:
+            save(report)
+
+    on_ray = [part for part in parts if part in ("single_shot", "loop")]
+    if on_ray:
+        owns_ray = not ray.is_initialized()
         if owns_ray:
-            ray.shutdown()
-    report["loop_vllm"] = peers_vllm.run_worker(scale, reps)
-    report["targets"] = targets(report)
-    report["machine"] = machine_info()
-    report["load_average"] = {"start": [round(x, 2) for x in load_before],
-                              "end": [round(x, 2) for x in os.getloadavg()]}
-    report["reps"] = reps
+            start_local_ray(None, log_to_driver=False)
+        ray.data.DataContext.get_current().enable_progress_bars = False
+        try:
+            with tempfile.TemporaryDirectory(prefix="peers-") as tmp:
+                if "single_shot" in parts:
+                    finished("single_shot", single_shot(lanes, n_images, reps, Path(tmp) / "single"))
+                if "loop" in parts:
+                    finished("loop", loop(lanes, n_examples, reps, Path(tmp) / "loop"))
+        finally:
+            if owns_ray:
+                ray.shutdown()
+    if "loop_vllm" in parts:
+        finished("loop_vllm", peers_vllm.run_worker(scale, reps))
     return report

@@ -27,7 +27,8 @@ spent in vLLM and the rest (:func:`chain_time`).
 
 :func:`run_worker` (run by :mod:`benchmarks.peers` in the project's environment) also runs the
 distill suite's vLLM worker (:func:`benchmarks.distill.run_vllm_worker`, 3 runs in one process)
-for the platform's ratio over the reference style and the ceiling vLLM's own step time sets.
+for the platform's ratio over the reference style, the ceiling vLLM's own step time sets and
+where the platform's time went beside vLLM's steps (:func:`ceiling_figures`).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ import argparse
 import base64
 import io
 import json
+import statistics
 import time
 from typing import Any
 
@@ -182,12 +184,26 @@ def run_worker(scale: float, reps: int) -> dict[str, Any]:
     command = [str(engine_suite.vllm_python()), "-m", "benchmarks.peers_vllm", "--model", path,
                "--examples", str(n), "--max-tokens", str(max_tokens), "--reps", str(reps)]
     report = engine_suite.run_worker(command)
-    ceiling = distill_suite.run_vllm_worker(path, n, max_tokens, 3)
-    limit = ceiling.get("engine_steps", {}).get("ratio_ceiling")
-    report["distill_vllm"] = {key: ceiling.get(key) for key in ("ratio", "same_outputs", "platform_s", "reference_s")}
-    report["distill_vllm"]["ratio_ceiling"] = limit
-    report["ceiling_share"] = round(ceiling["ratio"] / limit, 4) if limit else None
+    report["distill_vllm"] = ceiling_figures(distill_suite.run_vllm_worker(path, n, max_tokens, 3))
+    report["ceiling_share"] = report["distill_vllm"]["ceiling_share"]
     return report
+
+
+def ceiling_figures(distill_vllm: dict[str, Any]) -> dict[str, Any]:
+    """The distill suite's vLLM figures the peers suite reports: the ratio, its ceiling, the share
+    of it reached, and where the platform's time went (medians): inside vLLM's steps, adding
+    requests between them (vLLM's own prompt rendering and image processing, in the same process)
+    and the rest (the stepping thread waiting for a request to add)."""
+    steps = distill_vllm.get("engine_steps", {})
+    limit = steps.get("ratio_ceiling")
+    figures = {key: distill_vllm.get(key) for key in ("ratio", "same_outputs", "platform_s", "reference_s")}
+    figures |= {"ratio_ceiling": limit, "ceiling_share": round(distill_vllm["ratio"] / limit, 4) if limit else None}
+    if steps:
+        wall, busy = statistics.median(distill_vllm["platform_s"]), statistics.median(steps["platform_busy_s"])
+        adding = statistics.median(steps["platform_adding_s"])
+        figures["platform_time_s"] = {"wall": round(wall, 3), "in_steps": round(busy, 3),
+                                      "adding_requests": round(adding, 3), "rest": round(wall - busy - adding, 3)}
+    return figures
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,9 +6,11 @@ from __future__ import annotations
 import json
 import math
 import os
+import runpy
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -51,6 +53,36 @@ def test_benchmark_job_runs_the_distill_and_efficiency_suites(tmp_path):
     # Same examples and loop through the job's worker: the same engine requests, each awaited on its
     # own (p0, then two attempts of critique, revise, verify: 7 per example, 2 examples at this scale).
     assert loop["engine_calls"] == worker["engine_calls"] == 2 * (1 + 3 * 2)
+
+
+def test_the_peers_ceiling_figures_say_where_the_platforms_time_went():
+    """``peers.loop_vllm.distill_vllm`` from the distill suite's vLLM figures: the share of the
+    ceiling reached, and the median wall time split into steps, adding requests and the rest."""
+    from benchmarks.peers_vllm import ceiling_figures
+
+    report = {"ratio": 4.5, "same_outputs": True, "platform_s": [1.8, 1.7, 2.0], "reference_s": [8.0, 7.6, 8.2],
+              "engine_steps": {"ratio_ceiling": 5.0, "platform_busy_s": [1.5, 1.6, 1.4],
+                               "platform_adding_s": [0.125, 0.1, 0.15]}}
+    figures = ceiling_figures(report)
+    assert figures["ceiling_share"] == 0.9 and figures["ratio_ceiling"] == 5.0 and figures["same_outputs"] is True
+    assert figures["platform_time_s"] == {"wall": 1.8, "in_steps": 1.5, "adding_requests": 0.125, "rest": 0.175}
+    assert ceiling_figures({"ratio": 4.5})["ceiling_share"] is None  # no vLLM steps counted: no ceiling
+
+
+def test_benchmark_job_names_a_suites_parts_and_refuses_unknown_ones(monkeypatch, tmp_path):
+    """``peers.loop_vllm`` runs one part of a suite with parts, and the file holds it; a part of a
+    suite without, or an unknown part, is refused with the names it knows."""
+    benchmark = SimpleNamespace(**runpy.run_path(str(REPO / "jobs" / "benchmark.py")))
+    monkeypatch.setenv("SELFREVISION_VLLM_PYTHON", str(tmp_path / "no-vllm" / "python"))
+    assert benchmark.main(["peers.loop_vllm", "reps=1", f"output={tmp_path / 'bench.json'}"]) == 0
+    peers = json.loads((tmp_path / "bench.json").read_text())["suites"]["peers"]
+    assert peers["loop_vllm"]["skipped"].startswith("no vLLM environment") and "loop" not in peers
+    assert peers["targets"]["single_shot"]["value"] is None and peers["reps"] == 1
+    assert benchmark._selection(["peers.loop_vllm", "peers.single_shot", "export"]) == (
+        {"peers": ("loop_vllm", "single_shot"), "export": None}, [])
+    assert benchmark._selection(["peers", "peers.loop"]) == ({"peers": None}, [])
+    assert benchmark._selection(["peers.nope", "export.part", "nosuite"])[1] == ["peers.nope", "export.part", "nosuite"]
+    assert benchmark.main(["peers.nope"]) == 2
 
 
 @pytest.mark.slow
@@ -114,9 +146,13 @@ def test_engine_steps_splits_the_steady_state_from_the_ramp_down():
     assert engine_steps(engine, results(), 6, 4, into) == [4, 4, 4, 3, 2, 1]
     (steady,), (whole,) = into["steady"], into["whole"]
     assert steady == {"steps": 30, "busy_s": 0.3, "mean_in_flight": 4.0, "mean_seqs": 4.0, "max_num_seqs": 4,
-                      "seqs_share": 1.0, "full_steps_share": 1.0}
+                      "seqs_share": 1.0, "full_steps_share": 1.0, "added": 0, "adding_s": 0.0}
     assert whole["steps"] == 60 and whole["mean_seqs"] == 3.0 and whole["full_steps_share"] == 0.5
     assert StepStats(4, steps=1).after_step(9, 0.5) - StepStats(4, steps=1) == StepStats(4, 1, 0.5, 9, 4, 1)
+    # Requests added between steps, and the time that took, count apart from the steps.
+    first = StepStats(4).after_adding(3, 0.25)
+    window = first.after_step(3, 0.5).after_adding(2, 0.125) - first
+    assert (window.steps, window.busy_s, window.added, window.adding_s) == (1, 0.5, 2, 0.125)
     plain = object()  # an engine without step totals (transformers): results pass through untouched
     assert engine_steps(plain, iter([1, 2]), 2, 2, into) == [1, 2] and len(into["whole"]) == 1
 
@@ -237,7 +273,10 @@ def test_peers_suite_against_ray_data_llm_at_a_tiny_scale(monkeypatch, tmp_path)
     assert "peers" in SUITES
     monkeypatch.setattr(peers, "LOOP", {"max_rounds": 1, "revisions_per_round": 1})
     monkeypatch.setenv("SELFREVISION_VLLM_PYTHON", str(tmp_path / "no-vllm" / "python"))
-    report = json.loads(json.dumps(peers.run(scale=1 / 256, reps=1)))
+    saved: list[list[str]] = []  # the parts each save had, as jobs/benchmark.py rewrites its file
+    report = json.loads(json.dumps(peers.run(scale=1 / 256, reps=1, save=lambda r: saved.append(
+        [part for part in peers.PARTS if part in r]))))
+    assert saved == [["single_shot"], ["single_shot", "loop"], ["single_shot", "loop", "loop_vllm"]]
     single, loop = report["single_shot"], report["loop"]
     assert single["images"] == 4 and loop["examples"] == 4 and single["lanes"] == loop["lanes"] == 2
     for part in (single, loop):

@@ -43,6 +43,9 @@ def test_distill_suite_on_vllm_gives_the_reference_plans(tiny_qwen_path):
     steps = report["engine_steps"]
     assert steps["whole"]["steps"] >= 7 and 1 < steps["whole"]["mean_in_flight"] <= 2
     assert 0 < steps["platform_busy_s"][0] <= report["platform_s"][0]
+    # Each call is one request added between steps, in the stepping thread: steps and adding fit in the run.
+    assert steps["whole"]["added"] == report["calls"] and steps["platform_adding_s"][0] > 0
+    assert steps["platform_busy_s"][0] + steps["platform_adding_s"][0] <= report["platform_s"][0]
     assert steps["ratio_ceiling"] == round(report["reference_s"][0] / steps["platform_busy_s"][0], 3)
 
 

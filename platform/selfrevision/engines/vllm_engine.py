@@ -59,7 +59,7 @@ import threading
 import time
 from collections import defaultdict
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from selfrevision.config.schema import VLLM_DEVICE_DEFAULTS, ModelConfig
@@ -108,8 +108,10 @@ class StepStats:
     waiting in its queue), how many of them its batch could hold (``seqs``: at most
     ``max_num_seqs``; an upper bound of what vLLM ran, which token budgets or KV-cache room can
     cut further) and whether that filled the batch (``full``). ``busy_s`` is the time ``step``
-    took to return: the engine's own time, the floor of the caller's wall time. The difference
-    of two snapshots describes the window between them.
+    took to return: the engine's own time, the floor of the caller's wall time. Between steps
+    the thread adds the requests submitted meanwhile (``added``), which takes ``adding_s``: vLLM
+    renders each prompt (its images through the multi-modal processor) and enters it, time the
+    engine does not step. The difference of two snapshots describes the window between them.
     """
 
     max_num_seqs: int
@@ -118,24 +120,32 @@ class StepStats:
     in_flight: int = 0
     seqs: int = 0
     full: int = 0
+    added: int = 0
+    adding_s: float = 0.0
 
     def __sub__(self, earlier: StepStats) -> StepStats:
         return StepStats(self.max_num_seqs, self.steps - earlier.steps, self.busy_s - earlier.busy_s,
-                         self.in_flight - earlier.in_flight, self.seqs - earlier.seqs, self.full - earlier.full)
+                         self.in_flight - earlier.in_flight, self.seqs - earlier.seqs, self.full - earlier.full,
+                         self.added - earlier.added, self.adding_s - earlier.adding_s)
 
     def after_step(self, in_flight: int, seconds: float) -> StepStats:
         seqs = min(in_flight, self.max_num_seqs)
-        return StepStats(self.max_num_seqs, self.steps + 1, self.busy_s + seconds, self.in_flight + in_flight,
-                         self.seqs + seqs, self.full + (seqs == self.max_num_seqs))
+        return replace(self, steps=self.steps + 1, busy_s=self.busy_s + seconds, in_flight=self.in_flight + in_flight,
+                       seqs=self.seqs + seqs, full=self.full + (seqs == self.max_num_seqs))
+
+    def after_adding(self, requests: int, seconds: float) -> StepStats:
+        return replace(self, added=self.added + requests, adding_s=self.adding_s + seconds)
 
     def summary(self) -> dict[str, float]:
         """Per-step means of the window: requests in vLLM, those its batch could hold (and their
-        share of ``max_num_seqs``), and the share of steps with a full batch."""
+        share of ``max_num_seqs``), and the share of steps with a full batch; the requests added
+        and the time adding them took."""
         steps = max(self.steps, 1)
         return {"steps": self.steps, "busy_s": round(self.busy_s, 3),
                 "mean_in_flight": round(self.in_flight / steps, 2), "mean_seqs": round(self.seqs / steps, 2),
                 "max_num_seqs": self.max_num_seqs, "seqs_share": round(self.seqs / steps / self.max_num_seqs, 4),
-                "full_steps_share": round(self.full / steps, 4)}
+                "full_steps_share": round(self.full / steps, 4), "added": self.added,
+                "adding_s": round(self.adding_s, 3)}
 
 
 class _Stepper:
@@ -181,6 +191,7 @@ class _Stepper:
                 for future in self._running.values():
                     future.cancel()
                 return
+            adding = time.perf_counter()
             for prompt, params, future in items:
                 if not future.set_running_or_notify_cancel():
                     continue
@@ -195,6 +206,8 @@ class _Stepper:
                     future.set_exception(err)
                     continue
                 self._running[request_id] = future
+            if items:
+                self.stats = self.stats.after_adding(len(items), time.perf_counter() - adding)
             gone = [rid for rid, future in self._running.items() if future.cancelled()]
             if gone:
                 engine.abort_request(gone)
