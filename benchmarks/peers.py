@@ -432,8 +432,8 @@ def targets(report: dict[str, Any]) -> dict[str, dict[str, Any]]:
 
 def run(scale: float = 1.0, reps: int = 3, parts: tuple[str, ...] = PARTS,
         save: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
-    """The ``parts`` named (all by default), in order; ``save`` gets the report after each part, so
-    a long run keeps the parts it finished (a full-scale loop chain takes most of an hour)."""
+    """The ``parts`` named (all by default), in the suite's order; ``save`` gets the report after
+    each part, so a long run keeps the parts it finished (a full-scale loop chain takes most of an hour)."""
     import ray
 
     from benchmarks import peers_vllm
@@ -453,8 +453,7 @@ def run(scale: float = 1.0, reps: int = 3, parts: tuple[str, ...] = PARTS,
         if save is not None:
             save(report)
 
-    on_ray = [part for part in parts if part in ("single_shot", "loop")]
-    if on_ray:
+    if {"single_shot", "loop"} & set(parts):  # the parts on the latency server, in one Ray instance
         owns_ray = not ray.is_initialized()
         if owns_ray:
             start_local_ray(None, log_to_driver=False)

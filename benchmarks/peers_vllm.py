@@ -37,7 +37,6 @@ import argparse
 import base64
 import io
 import json
-import statistics
 import time
 from typing import Any
 
@@ -191,16 +190,17 @@ def run_worker(scale: float, reps: int) -> dict[str, Any]:
 
 def ceiling_figures(distill_vllm: dict[str, Any]) -> dict[str, Any]:
     """The distill suite's vLLM figures the peers suite reports: the ratio, its ceiling, the share
-    of it reached, and where the platform's time went (medians): inside vLLM's steps, adding
-    requests between them (vLLM's own prompt rendering and image processing, in the same process)
-    and the rest (the stepping thread waiting for a request to add)."""
+    of it reached, and where the platform's time went in its median run (by wall time): inside
+    vLLM's steps, adding requests between them (vLLM's own prompt rendering and image processing,
+    in the same process) and the rest (the stepping thread waiting for a request to add)."""
     steps = distill_vllm.get("engine_steps", {})
     limit = steps.get("ratio_ceiling")
     figures = {key: distill_vllm.get(key) for key in ("ratio", "same_outputs", "platform_s", "reference_s")}
     figures |= {"ratio_ceiling": limit, "ceiling_share": round(distill_vllm["ratio"] / limit, 4) if limit else None}
     if steps:
-        wall, busy = statistics.median(distill_vllm["platform_s"]), statistics.median(steps["platform_busy_s"])
-        adding = statistics.median(steps["platform_adding_s"])
+        walls = distill_vllm["platform_s"]
+        run = sorted(range(len(walls)), key=walls.__getitem__)[len(walls) // 2]
+        wall, busy, adding = walls[run], steps["platform_busy_s"][run], steps["platform_adding_s"][run]
         figures["platform_time_s"] = {"wall": round(wall, 3), "in_steps": round(busy, 3),
                                       "adding_requests": round(adding, 3), "rest": round(wall - busy - adding, 3)}
     return figures

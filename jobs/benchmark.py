@@ -28,11 +28,11 @@ def _flat(prefix: str, value, rows: list[tuple[str, str]]) -> None:
 
 
 def _selection(names: list[str]) -> tuple[dict[str, tuple[str, ...] | None], list[str]]:
-    """Each suite named (all when none is) with the parts named for it (``None``: all of them), and
-    the names that are no suite or part."""
+    """Each suite named with the parts named for it (``None``: all of them), and the names that are
+    no suite or part."""
     chosen: dict[str, tuple[str, ...] | None] = {}
     unknown = []
-    for name in names or SUITES:
+    for name in names:
         suite, _, part = name.partition(".")
         if suite not in SUITES:
             unknown.append(name)
@@ -40,14 +40,16 @@ def _selection(names: list[str]) -> tuple[dict[str, tuple[str, ...] | None], lis
             chosen[suite] = None
         elif part not in getattr(importlib.import_module(f"benchmarks.{suite}"), "PARTS", ()):
             unknown.append(name)
-        elif chosen.get(suite, ()) is not None:
+        elif chosen.get(suite, ()) is not None:  # unless the whole suite is already chosen
             chosen[suite] = (*chosen.get(suite, ()), part)
     return chosen, unknown
 
 
 def main(argv: list[str]) -> int:
     options = dict(a.split("=", 1) for a in argv if "=" in a)
-    chosen, unknown = _selection([a for a in argv if "=" not in a])
+    # Every suite by default: the gpu suite reports {"skipped": "no GPU"} where CUDA is absent.
+    names = [a for a in argv if "=" not in a] or list(SUITES)
+    chosen, unknown = _selection(names)
     unknown += [k for k in options if k not in ("output", "scale", "reps")]
     if unknown:
         print(f"benchmark: unknown suite, part or option {unknown}; suites: {', '.join(SUITES)} "
@@ -55,8 +57,6 @@ def main(argv: list[str]) -> int:
         return 2
     scale, reps = float(options.get("scale", 1.0)), int(options.get("reps", 3))
     output = Path(options.get("output", "runs/benchmark.json"))
-    # Every suite by default: the gpu suite reports {"skipped": "no GPU"} where CUDA is absent.
-    names = [a for a in argv if "=" not in a] or list(SUITES)
     report = {"machine": machine_info(), "config": {"suites": names, "scale": scale, "reps": reps}, "suites": {}}
     for suite, parts in chosen.items():
         module = importlib.import_module(f"benchmarks.{suite}")

@@ -57,15 +57,16 @@ def test_benchmark_job_runs_the_distill_and_efficiency_suites(tmp_path):
 
 def test_the_peers_ceiling_figures_say_where_the_platforms_time_went():
     """``peers.loop_vllm.distill_vllm`` from the distill suite's vLLM figures: the share of the
-    ceiling reached, and the median wall time split into steps, adding requests and the rest."""
+    ceiling reached, and the median run's wall time split into steps, adding requests and the rest
+    (that run's own figures, which add up, not the medians of each)."""
     from benchmarks.peers_vllm import ceiling_figures
 
     report = {"ratio": 4.5, "same_outputs": True, "platform_s": [1.8, 1.7, 2.0], "reference_s": [8.0, 7.6, 8.2],
-              "engine_steps": {"ratio_ceiling": 5.0, "platform_busy_s": [1.5, 1.6, 1.4],
+              "engine_steps": {"ratio_ceiling": 5.0, "platform_busy_s": [1.4, 1.5, 1.6],
                                "platform_adding_s": [0.125, 0.1, 0.15]}}
     figures = ceiling_figures(report)
     assert figures["ceiling_share"] == 0.9 and figures["ratio_ceiling"] == 5.0 and figures["same_outputs"] is True
-    assert figures["platform_time_s"] == {"wall": 1.8, "in_steps": 1.5, "adding_requests": 0.125, "rest": 0.175}
+    assert figures["platform_time_s"] == {"wall": 1.8, "in_steps": 1.4, "adding_requests": 0.125, "rest": 0.275}
     assert ceiling_figures({"ratio": 4.5})["ceiling_share"] is None  # no vLLM steps counted: no ceiling
 
 

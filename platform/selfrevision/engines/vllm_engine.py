@@ -59,7 +59,7 @@ import threading
 import time
 from collections import defaultdict
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from selfrevision.config.schema import VLLM_DEVICE_DEFAULTS, ModelConfig
@@ -109,7 +109,7 @@ class StepStats:
     ``max_num_seqs``; an upper bound of what vLLM ran, which token budgets or KV-cache room can
     cut further) and whether that filled the batch (``full``). ``busy_s`` is the time ``step``
     took to return: the engine's own time, the floor of the caller's wall time. Between steps
-    the thread adds the requests submitted meanwhile (``added``), which takes ``adding_s``: vLLM
+    the thread takes in the requests submitted meanwhile (``added``), which takes ``adding_s``: vLLM
     renders each prompt (its images through the multi-modal processor) and enters it, time the
     engine does not step. The difference of two snapshots describes the window between them.
     """
@@ -124,9 +124,8 @@ class StepStats:
     adding_s: float = 0.0
 
     def __sub__(self, earlier: StepStats) -> StepStats:
-        return StepStats(self.max_num_seqs, self.steps - earlier.steps, self.busy_s - earlier.busy_s,
-                         self.in_flight - earlier.in_flight, self.seqs - earlier.seqs, self.full - earlier.full,
-                         self.added - earlier.added, self.adding_s - earlier.adding_s)
+        totals = (f.name for f in fields(self) if f.name != "max_num_seqs")
+        return replace(self, **{name: getattr(self, name) - getattr(earlier, name) for name in totals})
 
     def after_step(self, in_flight: int, seconds: float) -> StepStats:
         seqs = min(in_flight, self.max_num_seqs)
