@@ -109,9 +109,10 @@ class StepStats:
     ``max_num_seqs``; an upper bound of what vLLM ran, which token budgets or KV-cache room can
     cut further) and whether that filled the batch (``full``). ``busy_s`` is the time ``step``
     took to return: the engine's own time, the floor of the caller's wall time. Between steps
-    the thread takes in the requests submitted meanwhile (``added``), which takes ``adding_s``: vLLM
-    renders each prompt (its images through the multi-modal processor) and enters it, time the
-    engine does not step. The difference of two snapshots describes the window between them.
+    the thread hands vLLM the requests submitted meanwhile and not cancelled (``added``, those vLLM
+    rejects included), which takes ``adding_s``: vLLM renders each prompt (its images through the
+    multi-modal processor) and enters it, time the engine does not step. The difference of two
+    snapshots describes the window between them.
     """
 
     max_num_seqs: int
@@ -190,10 +191,11 @@ class _Stepper:
                 for future in self._running.values():
                     future.cancel()
                 return
-            adding = time.perf_counter()
+            adding, taken = time.perf_counter(), 0
             for prompt, params, future in items:
                 if not future.set_running_or_notify_cancel():
-                    continue
+                    continue  # cancelled before it was added: never handed to vLLM, not counted
+                taken += 1
                 request_id = f"sr-{next(self._ids)}"  # outputs and aborts name requests by this id
                 params.output_kind = RequestOutputKind.FINAL_ONLY
                 try:
@@ -205,8 +207,8 @@ class _Stepper:
                     future.set_exception(err)
                     continue
                 self._running[request_id] = future
-            if items:
-                self.stats = self.stats.after_adding(len(items), time.perf_counter() - adding)
+            if taken:
+                self.stats = self.stats.after_adding(taken, time.perf_counter() - adding)
             gone = [rid for rid, future in self._running.items() if future.cancelled()]
             if gone:
                 engine.abort_request(gone)
